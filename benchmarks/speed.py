@@ -81,6 +81,7 @@ def measure(
             net.draws(prep.next_states, None),
             net.draws(prep.mu0_states, None),
             model.next_nb.k,
+            with_rows=True,
         )
     k = choose_k(first.rows, cfg.kl_delta)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)

@@ -201,7 +201,7 @@ def run_fit(
 
     precond = ReusedILU()
 
-    def evaluate_now(k: int, warm=None, grad: bool = True):
+    def evaluate_now(k: int, warm=None, grad: bool = True, rows: bool = False):
         eta_next, eta0 = (None if e is None else e.to(device) for e in draws())
         with torch.set_grad_enabled(grad):
             return evaluate(
@@ -211,6 +211,7 @@ def run_fit(
                 k,
                 warm,
                 precond,
+                with_rows=rows,
             )
 
     def bound_now() -> dict[str, float]:
@@ -219,8 +220,9 @@ def run_fit(
         return {"mean": float(beta.mean()), "median": float(beta.median())}
 
     bounds = {"initial": bound_now()}
-    first = evaluate_now(model.next_nb.k, grad=False)
-    k = min(cfg.k or choose_k(first.rows, cfg.kl_delta), model.next_nb.k)  # ≤ candidates
+    first = evaluate_now(model.next_nb.k, grad=False, rows=cfg.k is None)
+    k = cfg.k or choose_k(first.rows, cfg.kl_delta)  # type: ignore[arg-type]  # rows asked for
+    k = min(k, model.next_nb.k)  # ≤ candidates
     state = FitState(net=net)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     warm = None
@@ -231,7 +233,8 @@ def run_fit(
     )
     try:
         for it in bar:
-            ev = evaluate_now(k, warm)
+            recheck = cfg.k is None and cfg.recheck_every and (it + 1) % cfg.recheck_every == 0
+            ev = evaluate_now(k, warm, rows=bool(recheck))
             opt.zero_grad()
             if ev.surrogate.requires_grad:
                 (-ev.surrogate).backward()
@@ -246,7 +249,7 @@ def run_fit(
             bar.set_postfix(J=f"{ev.j_hat:.4g}", k=k)
             opt.step()
             warm = (ev.q, ev.mu)
-            if cfg.k is None and cfg.recheck_every and (it + 1) % cfg.recheck_every == 0:
+            if recheck and ev.rows is not None:
                 if float(mean_kl_per_k(ev.rows)[k - 1]) > cfg.kl_delta:
                     k = choose_k(ev.rows, cfg.kl_delta)
     except KeyboardInterrupt:

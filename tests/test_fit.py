@@ -101,11 +101,11 @@ def test_nan_stops_with_last_good_policy(tmp_path, monkeypatch):
     real = fit_mod.evaluate
     calls = {"n": 0}
 
-    def poisoned(model, act_next, act_mu0, k, warm=None, precond=None):
+    def poisoned(model, act_next, act_mu0, k, warm=None, precond=None, **kw):
         calls["n"] += 1
         if calls["n"] == 5:
             act_next = act_next * float("nan")
-        return real(model, act_next, act_mu0, k, warm, precond)
+        return real(model, act_next, act_mu0, k, warm, precond, **kw)
 
     monkeypatch.setattr(fit_mod, "evaluate", poisoned)
     demos, task = grid_demos(tmp_path)

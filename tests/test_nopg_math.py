@@ -13,7 +13,7 @@ import torch
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, silverman
 from nopg_cli.nopg.kernels import epsilon, log_gauss
 from nopg_cli.nopg.neighbours import state_neighbours
-from nopg_cli.nopg.objective import build_model, evaluate, transition_rows
+from nopg_cli.nopg.objective import build_model, evaluate, sparse_rows, transition_rows
 from nopg_cli.nopg.solve import transition_matrix
 from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k, top_k
 from nopg_cli.policy import make_policy
@@ -104,8 +104,7 @@ def test_sparse_model_equals_dense_loop(variant):
         act_next = net.draws(torch.as_tensor(S2), None)
         act0 = net.draws(torch.as_tensor(mu0), None)
         ev = evaluate(model, act_next, act0, k=n)
-        vals, cols = top_k(transition_rows(model, act_next), model.next_nb.idx, n)
-        vals = vals * (~model.terminal).to(F64).unsqueeze(1)
+        vals, cols = sparse_rows(model, act_next, n)  # the path evaluate takes
     P = transition_matrix(vals.numpy(), cols.numpy(), n).toarray()
 
     def pol(s):
@@ -184,8 +183,31 @@ def test_top_k_renormalises_and_keeps_largest():
     eps = torch.tensor([[0.1, 0.5, 0.4]], dtype=F64)
     idx = torch.tensor([[7, 8, 9]])
     vals, cols = top_k(eps, idx, 2)
-    assert cols.tolist() == [[8, 9]]
-    torch.testing.assert_close(vals, torch.tensor([[5 / 9, 4 / 9]], dtype=F64))
+    order = torch.argsort(cols, dim=1)  # the kept entries come in no particular order
+    assert torch.gather(cols, 1, order).tolist() == [[8, 9]]
+    torch.testing.assert_close(
+        torch.gather(vals, 1, order), torch.tensor([[5 / 9, 4 / 9]], dtype=F64)
+    )
+
+
+@pytest.mark.parametrize("k", [3, 7, 12])
+def test_deterministic_fast_path_equals_top_k_of_full_rows(k):
+    """NOPG-D's softmax over the top-k logits = renormalised top k of the full rows."""
+    S, A, R, S2, T, mu0 = tiny_data(n=12, seed=3)
+    model = setup_model(S, A, R, S2, T, mu0, np.array([0.7, 0.9]), np.array([0.4]), 0.9, K=10)
+    assert bool(model.terminal.any())  # the fast path must zero terminal rows too
+    net = make_policy("d", S, np.array([-1.0]), np.array([1.0]), seed=3)
+    with torch.no_grad():
+        act_next = net.draws(torch.as_tensor(S2), None)
+    gains = act_next.clone().requires_grad_(True)
+    fast_vals, fast_cols = sparse_rows(model, gains, k)
+    ref_vals, ref_cols = top_k(transition_rows(model, act_next), model.next_nb.idx, k)
+    ref_vals = ref_vals * (~model.terminal).to(F64).unsqueeze(1)
+    dense_fast = torch.zeros(model.n, model.n, dtype=F64).scatter_add(1, fast_cols, fast_vals)
+    dense_ref = torch.zeros(model.n, model.n, dtype=F64).scatter_add(1, ref_cols, ref_vals)
+    torch.testing.assert_close(dense_fast, dense_ref, rtol=1e-12, atol=1e-14)
+    (g,) = torch.autograd.grad(dense_fast.sum(), gains)
+    assert torch.isfinite(g).all()
 
 
 def test_iterative_solver_matches_direct(monkeypatch):

@@ -16,7 +16,7 @@ from torch import Tensor
 from nopg_cli.nopg.kernels import epsilon, log_gauss
 from nopg_cli.nopg.neighbours import Neighbours, truncation_bound
 from nopg_cli.nopg.solve import ReusedILU, solve_bellman, transition_matrix
-from nopg_cli.nopg.sparse import top_k
+from nopg_cli.nopg.sparse import top_k, top_positions
 
 
 @dataclass(frozen=True)
@@ -106,6 +106,27 @@ def initial_weights(model: Model, act_mu0: Tensor) -> Tensor:
     return out.index_add(0, model.mu0_nb.idx.reshape(-1), eps.reshape(-1)) / eps.shape[0]
 
 
+def sparse_rows(model: Model, act_next: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """P̂'s kept entries: values (n, k) — each non-terminal row's top k renormalised to sum
+    to 1, terminal rows 0 — and their sample indices (n, k). act_next: (n, Z, dA).
+    """
+    if act_next.shape[1] == 1:
+        # NOPG-D: ε_j ∝ exp(logit_j), so the renormalised top k of a row's softmax is the
+        # softmax of its top k logits — one fused op instead of softmax, select, divide.
+        logits = model.next_nb.log_psi + log_gauss(act_next - model.nbr_actions_next, model.h_a)
+        if k < logits.shape[1]:
+            pos = top_positions(logits, k)
+            logits, cols = torch.gather(logits, 1, pos), torch.gather(model.next_nb.idx, 1, pos)
+        else:
+            cols = model.next_nb.idx
+        vals = torch.softmax(logits, dim=1)
+    else:
+        vals, cols = top_k(transition_rows(model, act_next), model.next_nb.idx, k)
+    # Terminal rows: multiplying by 0 (rather than zeroing the full rows first) also keeps
+    # top_k's division by a clamped zero sum out of the backward pass (else NaN gradients).
+    return vals * (~model.terminal).to(vals.dtype).unsqueeze(1), cols
+
+
 @dataclass(frozen=True)
 class Evaluation:
     """Ĵ = ε₀ᵀq, the surrogate whose gradient is Eq. 45, and the solved q, μ (n,)."""
@@ -114,7 +135,7 @@ class Evaluation:
     surrogate: Tensor
     q: np.ndarray
     mu: np.ndarray
-    rows: Tensor  # (n, K) un-truncated rows, for k* checks
+    rows: Tensor | None  # (n, K) un-truncated rows for k* checks, when asked for
 
 
 def evaluate(
@@ -124,23 +145,25 @@ def evaluate(
     k: int,
     warm: tuple[np.ndarray, np.ndarray] | None = None,
     precond: ReusedILU | None = None,
+    with_rows: bool = False,
 ) -> Evaluation:
     """Algorithm 1 lines 2–6 for the current policy's action draws.
 
     act_next: (n, Z, dA) at the next states; act_mu0: (N0, Z, dA) at the μ₀ draws; k: kept
     entries per row; warm: previous (q, μ) to start an iterative solver from; precond: a
-    preconditioner cache kept across the updates of one fit.
+    preconditioner cache kept across the updates of one fit; with_rows: also return the
+    full (n, K) rows (an extra pass, needed only when k* is (re)checked).
     """
-    rows = transition_rows(model, act_next)
-    vals, cols = top_k(rows, model.next_nb.idx, k)
-    # Terminal rows are already 0, but top_k's renormalisation divides them by a clamped
-    # zero sum; masking again cuts that path out of the backward pass (else NaN gradients).
-    vals = vals * (~model.terminal).to(vals.dtype).unsqueeze(1)
+    rows = None
+    if with_rows:
+        with torch.no_grad():
+            rows = transition_rows(model, act_next)
+    vals, cols = sparse_rows(model, act_next, k)
     eps0 = initial_weights(model, act_mu0)
     if not (torch.isfinite(vals).all() and torch.isfinite(eps0).all()):
         nan = torch.full((), float("nan"), dtype=vals.dtype, device=vals.device)
         return Evaluation(
-            float("nan"), nan, np.full(model.n, np.nan), np.full(model.n, np.nan), rows.detach()
+            float("nan"), nan, np.full(model.n, np.nan), np.full(model.n, np.nan), rows
         )
     P = transition_matrix(vals.detach().cpu().numpy(), cols.cpu().numpy(), model.n)
     r = model.rewards.detach().cpu().numpy().astype(np.float64)
@@ -150,5 +173,5 @@ def evaluate(
     mut = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
     surrogate = eps0 @ qt + model.gamma * (mut.unsqueeze(1) * vals * qt[cols]).sum()
     return Evaluation(
-        j_hat=float(eps0.detach() @ qt), surrogate=surrogate, q=q, mu=mu, rows=rows.detach()
+        j_hat=float(eps0.detach() @ qt), surrogate=surrogate, q=q, mu=mu, rows=rows
     )
