@@ -4,8 +4,10 @@ Data: n transitions of the thesis' random pendulum behaviour policy (``record ra
 Each n runs in a fresh subprocess, so its peak resident set size (``ru_maxrss``) is its own.
 Timed separately: the one-time preparation (bandwidth CV, KD-tree neighbours, action
 widening, model) and the policy update of the fit loop (policy draws, ``evaluate`` with the
-sparse Bellman solves, backward pass, Adam step), median over several updates after a
-warm-up; "solver" is the ``solve_bellman`` part of an update.
+sparse Bellman solves, backward pass, Adam step). The update time is the *mean* over 30
+updates after 2 warm-up ones, so it carries its share of the preconditioner rebuilds (every
+10 updates) as a whole fit does; the median is shown too. "solver" is the ``solve_bellman``
+part of an update (mean), "iterations" BiCGSTAB's per system (mean).
 
     python -m benchmarks.speed [--quick] [--out benchmarks/speed.md]
 """
@@ -26,8 +28,11 @@ COLUMNS = (  # (header, key of measure()'s result, format)
     ("n", "n", "{}"),
     ("k", "k", "{}"),
     ("prepare s", "prepare_s", "{:.2f}"),
-    ("update ms", "update_ms", "{:.1f}"),
+    ("kernels", "dtype", "{}"),
+    ("update ms (mean)", "update_ms", "{:.1f}"),
+    ("update ms (median)", "update_median_ms", "{:.1f}"),
     ("solver ms", "solver_ms", "{:.1f}"),
+    ("iterations", "iterations", "{:.1f}"),
     ("RSS before prepare MB", "base_rss_mb", "{:.0f}"),
     ("peak RSS MB", "peak_rss_mb", "{:.0f}"),
 )
@@ -48,8 +53,9 @@ def measure(
         torch.set_num_threads(threads)
 
     from benchmarks.common import record
-    from nopg_cli.fit import FitConfig, prepare
+    from nopg_cli.fit import FitConfig, kernel_dtype, prepare
     from nopg_cli.nopg import objective
+    from nopg_cli.nopg import solve as solve_mod
     from nopg_cli.nopg.sparse import choose_k
     from nopg_cli.policy import make_policy
     from nopg_cli.tasks import get_task
@@ -72,9 +78,19 @@ def measure(
         return out
 
     objective.solve_bellman = timed_solve
+    iterations: list[int] = []
+    iterate = solve_mod._iterative
+
+    def counted(*args, **kwargs):
+        x, count = iterate(*args, **kwargs)
+        iterations.append(count)
+        return x, count
+
+    solve_mod._iterative = counted
     low, high = task.action_bounds()
     net = make_policy("d", demos.observations, low, high, seed)
-    model = prep.model
+    dtype = kernel_dtype(cfg.precision, demos.n)
+    model = prep.model.to(None, dtype)  # as run_fit does
     with torch.no_grad():
         first = objective.evaluate(
             model,
@@ -86,9 +102,11 @@ def measure(
     k = choose_k(first.rows, cfg.kl_delta)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     warm = None
-    precond = objective.ReusedILU()  # as in the fit loop: rebuilt every 50 updates
+    precond = objective.SkeletonILU()  # as in the fit loop
     update_ms, solver_ms = [], []
     for i in range(warmup + updates):
+        if i == warmup:
+            iterations.clear()
         solver_s[0] = 0.0
         t = time.perf_counter()
         ev = objective.evaluate(
@@ -107,13 +125,17 @@ def measure(
             update_ms.append(1e3 * (time.perf_counter() - t))
             solver_ms.append(1e3 * solver_s[0])
     objective.solve_bellman = solve
+    solve_mod._iterative = iterate
     return {
         "n": demos.n,
         "k": k,
         "candidates": model.next_nb.k,
+        "dtype": str(dtype).removeprefix("torch."),
         "prepare_s": prepare_s,
-        "update_ms": float(np.median(update_ms)),
-        "solver_ms": float(np.median(solver_ms)),
+        "update_ms": float(np.mean(update_ms)),
+        "update_median_ms": float(np.median(update_ms)),
+        "solver_ms": float(np.mean(solver_ms)),
+        "iterations": float(np.mean(iterations)) if iterations else 0.0,
         "base_rss_mb": base_rss,
         "peak_rss_mb": peak_rss_mb(),
         "threads": torch.get_num_threads(),
@@ -139,7 +161,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    updates = args.updates or (5 if args.quick else 10)
+    updates = args.updates or (10 if args.quick else 30)
     if args.child is not None:
         print(json.dumps(measure(args.child, updates, args.threads)))
         return
@@ -155,8 +177,10 @@ def main(argv: list[str] | None = None) -> None:
     body = (
         f"NOPG-D on random pendulum data (3-D states), {r['threads']} torch thread(s), "
         f"{r['candidates']} candidates, k = k* (kl_delta 0.01) at the initial policy; "
-        f"median of {updates} updates after 2 warm-up ones; one fresh process per n (its "
-        "peak RSS includes the interpreter, torch and the recorded data).\n\n" + table(header, rows)
+        f"mean (and median) of {updates} updates after 2 warm-up ones, so that the mean "
+        "carries the preconditioner rebuilds (every 10 updates) like a whole fit; one fresh "
+        "process per n (its peak RSS includes the interpreter, torch and the recorded "
+        "data).\n\n" + table(header, rows)
     )
     write_report(args.out, "NOPG-D update time and memory", body, threads=r["threads"])
 

@@ -18,12 +18,26 @@ from nopg_cli.errors import NopgError
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_actions
 from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import Model, build_model, evaluate, row_bound
-from nopg_cli.nopg.solve import ReusedILU
+from nopg_cli.nopg.solve import DIRECT_MAX_N, SkeletonILU
 from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k
 from nopg_cli.policy import PolicyFile, PolicyNet, make_policy
 from nopg_cli.tasks import Task
 
 DTYPE = torch.float64
+PRECISIONS = ("auto", "float64", "float32")
+
+
+def kernel_dtype(precision: str, n: int) -> torch.dtype:
+    """The dtype of the θ-dependent tensor work (kernels, top-k, surrogate, backward).
+
+    "auto" is float64 while Λ is factorised exactly (n ≤ ``DIRECT_MAX_N``) and float32 once
+    it is solved iteratively: the solver stops at a relative residual of 1e-4, so float64
+    weights (1e-16) would buy nothing there, while float32 halves the memory traffic and
+    runs the elementwise kernels 2–3× faster. The solve itself always runs in float64.
+    """
+    if precision == "auto":
+        return torch.float32 if n > DIRECT_MAX_N else torch.float64
+    return torch.float32 if precision == "float32" else torch.float64
 
 
 @dataclass(frozen=True)
@@ -47,8 +61,11 @@ class FitConfig:
     mc_mu0: int = 15  # N_μ0^MC
     recheck_every: int = 50
     device: str = "cpu"
+    precision: str = "auto"  # of the kernel and gradient tensors; see ``kernel_dtype``
 
     def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise NopgError(f"precision must be one of {', '.join(PRECISIONS)}")
         if self.variant not in ("d", "s"):
             raise NopgError(f"variant must be 'd' or 's', not {self.variant!r}")
         if self.iterations < 0 or self.lr <= 0:
@@ -195,11 +212,12 @@ def run_fit(
     # --device moves the θ-dependent tensor work (kernels, top-k, backward); the sparse solve
     # always runs on the CPU with scipy.
     device = torch.device(cfg.device)
-    model = prep.model.to(device)
+    dtype = kernel_dtype(cfg.precision, demos.n)
+    model = prep.model.to(device, dtype)
     net.to(device)
     next_states, mu0_states = prep.next_states.to(device), prep.mu0_states.to(device)
 
-    precond = ReusedILU()
+    precond = SkeletonILU()
 
     def evaluate_now(k: int, warm=None, grad: bool = True, rows: bool = False):
         eta_next, eta0 = (None if e is None else e.to(device) for e in draws())
@@ -216,12 +234,12 @@ def run_fit(
 
     def bound_now() -> dict[str, float]:
         with torch.no_grad():
-            beta = row_bound(model, net.draws(next_states, None)).cpu()
+            beta = row_bound(model, net.draws(next_states, None)).cpu().double()
         return {"mean": float(beta.mean()), "median": float(beta.median())}
 
     bounds = {"initial": bound_now()}
     first = evaluate_now(model.next_nb.k, grad=False, rows=cfg.k is None)
-    k = cfg.k or choose_k(first.rows, cfg.kl_delta)  # type: ignore[arg-type]  # rows asked for
+    k = cfg.k or choose_k(first.rows, cfg.kl_delta)
     k = min(k, model.next_nb.k)  # ≤ candidates
     state = FitState(net=net)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -296,6 +314,7 @@ def _metadata(demos, task, cfg, prep, k, state, j_hat, low, high) -> dict[str, A
         "h_a": prep.h_a.tolist(),
         "action_widening": prep.widening.tolist(),
         "k": k,
+        "kernel_dtype": str(kernel_dtype(cfg.precision, demos.n)).removeprefix("torch."),
         "candidates": prep.model.next_nb.k,
         "n": demos.n,
         "data_fingerprint": fingerprint(demos),

@@ -214,8 +214,8 @@ def test_iterative_solver_matches_direct(monkeypatch):
     import nopg_cli.nopg.solve as solve
 
     rng = np.random.default_rng(0)
-    n, k = 400, 5
-    cols = rng.integers(0, n, size=(n, k))
+    n, k = 400, 12  # k > the skeleton's 8, so the preconditioner is a real approximation
+    cols = np.stack([rng.choice(n, size=k, replace=False) for _ in range(n)])
     vals = rng.uniform(size=(n, k))
     vals /= vals.sum(axis=1, keepdims=True)
     P = transition_matrix(vals, cols, n)
@@ -226,14 +226,32 @@ def test_iterative_solver_matches_direct(monkeypatch):
     np.testing.assert_allclose(q2, q1, rtol=1e-7, atol=1e-7)
     np.testing.assert_allclose(mu2, mu1, rtol=1e-7, atol=1e-7)
     # A preconditioner from a perturbed (older) matrix still gives the exact solution.
-    pre = solve.ReusedILU()
+    pre = solve.SkeletonILU()
     old = transition_matrix(np.roll(vals, 1, axis=1), cols, n)
-    pre.get(lambda: sp.identity(n, format="csc") - 0.97 * old)
+    pre.get(old, 0.97)
     q3, mu3 = solve.solve_bellman(P, 0.97, r, e0, rtol=1e-10, precond=pre)
     np.testing.assert_allclose(q3, q1, rtol=1e-7, atol=1e-7)
     np.testing.assert_allclose(mu3, mu1, rtol=1e-7, atol=1e-7)
+    # float32 kernels: the solve runs in float32 and still reaches the requested residual.
+    q4, mu4 = solve.solve_bellman(P.astype(np.float32), 0.97, r, e0, precond=solve.SkeletonILU())
+    assert q4.dtype == np.float64
+    lam = sp.identity(n) - 0.97 * P
+    assert np.linalg.norm(lam @ q4 - r) <= 2e-4 * np.linalg.norm(r)
+    assert np.linalg.norm(lam.T @ mu4 - e0) <= 2e-4 * np.linalg.norm(e0)
     dense = np.eye(n) - 0.97 * P.toarray()
     np.testing.assert_allclose(dense @ q1, r, atol=1e-9)
+
+
+def test_skeleton_keeps_the_largest_entries_renormalised():
+    from nopg_cli.nopg.solve import skeleton
+
+    vals = np.zeros((10, 4))  # rows 1..9: terminal
+    vals[0] = [0.1, 0.4, 0.2, 0.3]
+    cols = np.tile([5, 6, 7, 8], (10, 1))
+    Pm = skeleton(transition_matrix(vals, cols, 10), 2).toarray()
+    expected = np.zeros((10, 10))
+    expected[0, 6], expected[0, 8] = 0.4 / 0.7, 0.3 / 0.7
+    np.testing.assert_allclose(Pm, expected, atol=1e-15)
 
 
 def test_neighbours_are_the_largest_state_kernels():

@@ -15,7 +15,7 @@ from torch import Tensor
 
 from nopg_cli.nopg.kernels import epsilon, log_gauss
 from nopg_cli.nopg.neighbours import Neighbours, truncation_bound
-from nopg_cli.nopg.solve import ReusedILU, solve_bellman, transition_matrix
+from nopg_cli.nopg.solve import SkeletonILU, solve_bellman, transition_matrix
 from nopg_cli.nopg.sparse import top_k, top_positions
 
 
@@ -40,22 +40,39 @@ class Model:
     def n(self) -> int:
         return int(self.rewards.shape[0])
 
-    def to(self, device: str | torch.device) -> Model:
-        """The same model with every tensor on ``device``."""
+    def to(
+        self, device: str | torch.device | None = None, dtype: torch.dtype | None = None
+    ) -> Model:
+        """The same model with every tensor on ``device`` and its floats as ``dtype``.
+
+        A cast also shifts each row's log ψ by its maximum: ε, the k* rows and the truncation
+        bound are ratios within a row, so nothing changes, but float32 then keeps its
+        precision where the weights are (near 0) rather than at −10³.
+        """
+
+        def f(x: Tensor) -> Tensor:
+            return x.to(device=device, dtype=dtype or x.dtype)
 
         def nb(x: Neighbours) -> Neighbours:
-            return Neighbours(idx=x.idx.to(device), log_psi=x.log_psi.to(device))
+            log_psi = x.log_psi
+            if dtype is not None and dtype != log_psi.dtype:
+                log_psi = log_psi - log_psi.max(dim=1, keepdim=True).values
+            return Neighbours(idx=x.idx.to(device), log_psi=f(log_psi))
 
         return Model(
-            rewards=self.rewards.to(device),
+            rewards=f(self.rewards),
             terminal=self.terminal.to(device),
             next_nb=nb(self.next_nb),
             mu0_nb=nb(self.mu0_nb),
-            nbr_actions_next=self.nbr_actions_next.to(device),
-            nbr_actions_mu0=self.nbr_actions_mu0.to(device),
-            h_a=self.h_a.to(device),
+            nbr_actions_next=f(self.nbr_actions_next),
+            nbr_actions_mu0=f(self.nbr_actions_mu0),
+            h_a=f(self.h_a),
             gamma=self.gamma,
         )
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.h_a.dtype
 
 
 def build_model(
@@ -94,6 +111,7 @@ def row_bound(model: Model, act_next: Tensor) -> Tensor:
 
     act_next: (n, 1, dA), e.g. the policy's (mean) action.
     """
+    act_next = act_next.to(model.dtype)
     log_phi = log_gauss(act_next - model.nbr_actions_next, model.h_a)  # (n, K)
     log_mass = torch.logsumexp(model.next_nb.log_psi + log_phi, dim=1)
     return truncation_bound(model.next_nb, log_mass, model.n, model.h_a)
@@ -144,7 +162,7 @@ def evaluate(
     act_mu0: Tensor,
     k: int,
     warm: tuple[np.ndarray, np.ndarray] | None = None,
-    precond: ReusedILU | None = None,
+    precond: SkeletonILU | None = None,
     with_rows: bool = False,
 ) -> Evaluation:
     """Algorithm 1 lines 2–6 for the current policy's action draws.
@@ -154,6 +172,8 @@ def evaluate(
     preconditioner cache kept across the updates of one fit; with_rows: also return the
     full (n, K) rows (an extra pass, needed only when k* is (re)checked).
     """
+    # The policy computes in float64; a float32 model takes its actions cast (differentiably).
+    act_next, act_mu0 = act_next.to(model.dtype), act_mu0.to(model.dtype)
     rows = None
     if with_rows:
         with torch.no_grad():
@@ -172,6 +192,4 @@ def evaluate(
     qt = torch.as_tensor(q, dtype=vals.dtype, device=vals.device)
     mut = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
     surrogate = eps0 @ qt + model.gamma * (mut.unsqueeze(1) * vals * qt[cols]).sum()
-    return Evaluation(
-        j_hat=float(eps0.detach() @ qt), surrogate=surrogate, q=q, mu=mu, rows=rows
-    )
+    return Evaluation(j_hat=float(e0 @ q), surrogate=surrogate, q=q, mu=mu, rows=rows)
