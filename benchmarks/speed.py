@@ -21,6 +21,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 FULL_N = (1_000, 3_000, 10_000, 30_000, 100_000)
 QUICK_N = (1_000, 10_000)
@@ -44,7 +45,7 @@ def peak_rss_mb() -> float:
 
 def measure(
     n: int, updates: int, threads: int | None, warmup: int = 2, seed: int = 0
-) -> dict[str, float]:
+) -> dict[str, Any]:
     """Time ``prepare`` and ``updates`` fit-loop updates on n random pendulum transitions."""
     import numpy as np
     import torch
@@ -99,6 +100,7 @@ def measure(
             model.next_nb.k,
             with_rows=True,
         )
+    assert first.rows is not None
     k = choose_k(first.rows, cfg.kl_delta)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     warm = None
@@ -142,7 +144,7 @@ def measure(
     }
 
 
-def run_child(n: int, updates: int, threads: int | None) -> dict[str, float]:
+def run_child(n: int, updates: int, threads: int | None) -> dict[str, Any]:
     """``measure(n)`` in a fresh interpreter, so that ``ru_maxrss`` is that n's alone."""
     root = Path(__file__).resolve().parents[1]
     cmd = [sys.executable, "-m", "benchmarks.speed", "--child", str(n), "--updates", str(updates)]
