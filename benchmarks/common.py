@@ -72,6 +72,7 @@ def table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
 
 
 ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"  # every script's markdown and PNGs
 
 
 def git_head(root: Path = ROOT) -> str:

@@ -158,7 +158,7 @@ def run_child(n: int, updates: int, threads: int | None) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="n = 1e3 and 1e4 only")
-    p.add_argument("--out", type=Path, default=Path(__file__).with_name("speed.md"))
+    p.add_argument("--out", type=Path, default=Path(__file__).with_name("results") / "speed.md")
     p.add_argument("--updates", type=int, default=None, help="timed updates per n")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
