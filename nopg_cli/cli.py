@@ -375,6 +375,14 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
     help="Where the policy network, kernels and gradient run (the sparse solve is always on CPU).",
 )
 @click.option(
+    "--precision",
+    type=click.Choice(["auto", "float64", "float32"]),
+    default="auto",
+    show_default=True,
+    help="Of the kernels and gradient; auto: float64 up to 2000 transitions (exact solve), "
+    "float32 above (iterative solve to 1e-4).",
+)
+@click.option(
     "--k",
     type=click.IntRange(min=1),
     default=None,
@@ -424,6 +432,7 @@ def fit(
     gamma: float | None,
     seed: int,
     device: str,
+    precision: str,
     k: int | None,
     kl_delta: float,
     candidates: int,
@@ -467,6 +476,7 @@ def fit(
         state_factor=_floats(state_factor),
         action_factor=_floats(action_factor),
         device=device,
+        precision=precision,
     )
     pf, state = run_fit(demos, task, cfg, progress=not quiet)
     save_policy(out, pf, overwrite=force)  # re-checked: another fit may have written it
