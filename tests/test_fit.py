@@ -222,6 +222,26 @@ def test_cli_fit_end_to_end(tmp_path, cli):
         "1,2",
     )
     assert r.exit_code == 2 and "needs 1 value or 1" in r.stderr
+    r = cli("fit", demo, "--iterations", "2", "--out", out, "--quiet", "--force", "--precision",
+            "float32")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert load_policy(out).metadata["kernel_dtype"] == "float32"
+
+
+def test_float32_iterative_fit_tracks_float64_exact(tmp_path, monkeypatch):
+    """The large-n path (float32 kernels, iterative solve to 1e-4) forced on small data gives
+    the same Ĵ trajectory as the exact float64 one, to the solver's tolerance."""
+    import nopg_cli.nopg.solve as solve
+
+    demos, task = grid_demos(tmp_path)
+    exact = run_fit(demos, task, FitConfig(iterations=20, precision="float64"), progress=False)
+    monkeypatch.setattr(solve, "DIRECT_MAX_N", 0)
+    fast = run_fit(demos, task, FitConfig(iterations=20, precision="float32"), progress=False)
+    assert fast[0].metadata["kernel_dtype"] == "float32"
+    j_exact = np.array([h["j_hat"] for h in exact[1].history])
+    j_fast = np.array([h["j_hat"] for h in fast[1].history])
+    np.testing.assert_allclose(j_fast, j_exact, rtol=2e-3)
+    assert exact[0].metadata["k"] == fast[0].metadata["k"]
 
 
 def test_cli_fit_refuses_mixed_tasks(tmp_path, cli):
