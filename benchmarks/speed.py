@@ -88,8 +88,7 @@ def measure(
         return x, count
 
     solve_mod._iterative = counted
-    low, high = task.action_bounds()
-    net = make_policy("d", demos.observations, low, high, seed)
+    net = make_policy("d", demos.observations, prep.action_low, prep.action_high, seed)
     dtype = kernel_dtype(cfg.precision, demos.n)
     model = prep.model.to(None, dtype)  # as run_fit does
     with torch.no_grad():

@@ -110,6 +110,23 @@ def _per_dim(values: tuple[float, ...] | None, d: int, name: str) -> np.ndarray 
     return np.asarray(values, dtype=np.float64)
 
 
+def policy_bounds(task: Task, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The policy's action range: the task's bounds narrowed to the demonstrated actions.
+
+    NOPG's model knows the dynamics only near the data's actions: for an action beyond
+    them the action kernel still normalises over the nearest demonstrated ones, so Ĵ cannot
+    tell 8 V from 24 V, and the gradient may drive the policy to untested, saturating
+    actions (the thesis' cart-pole policy is likewise 5·tanh on data in ±5 V, Table C4). A
+    dimension whose demonstrated actions are all equal keeps the task's bounds.
+    actions: (n, dA). Returns (low, high), each (dA,).
+    """
+    low, high = task.action_bounds()
+    lo = np.maximum(low, actions.min(axis=0))
+    hi = np.minimum(high, actions.max(axis=0))
+    flat = hi <= lo
+    return np.where(flat, low, lo), np.where(flat, high, hi)
+
+
 @dataclass(frozen=True)
 class Prepared:
     """The θ-independent part of a fit."""
@@ -121,6 +138,8 @@ class Prepared:
     h_a: np.ndarray
     widening: np.ndarray  # (dA,) factors applied to the CV action bandwidths
     gamma: float
+    action_low: np.ndarray  # (dA,) the policy's range, ``policy_bounds``
+    action_high: np.ndarray
 
 
 def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) -> Prepared:
@@ -130,9 +149,10 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
         raise NopgError(
             "needs at least 2 transitions to fit", demos.files[0] if demos.files else None
         )
-    low, high = task.action_bounds()
-    if A.shape[1] != len(low):
-        raise NopgError(f"actions have {A.shape[1]} dimensions, task {task.name} has {len(low)}")
+    if A.shape[1] != len(task.action_bounds()[0]):
+        n_task = len(task.action_bounds()[0])
+        raise NopgError(f"actions have {A.shape[1]} dimensions, task {task.name} has {n_task}")
+    low, high = policy_bounds(task, A)
     obs_dim = task.spaces()[0].shape[0]
     if S.shape[1] != obs_dim:
         raise NopgError(
@@ -181,6 +201,8 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
         h_a=h_a,
         widening=widening,
         gamma=gamma,
+        action_low=low,
+        action_high=high,
     )
 
 
@@ -205,8 +227,8 @@ def run_fit(
 ) -> tuple[PolicyFile, FitState]:
     """Fit a policy; Ctrl+C or a NaN stops early and keeps the last good policy."""
     rng = np.random.default_rng(cfg.seed)
-    low, high = task.action_bounds()
     prep = prepare(demos, task, cfg, rng)
+    low, high = prep.action_low, prep.action_high
     net = make_policy(cfg.variant, demos.observations, low, high, cfg.seed)
     draws = Draws(cfg, demos.n, len(prep.mu0_states), len(low))
     # --device moves the θ-dependent tensor work (kernels, top-k, backward); the sparse solve

@@ -136,6 +136,22 @@ def test_degenerate_data_errors_or_falls_back(tmp_path, make_demos):
     assert pf.metadata["h_s"] == [1.0, 1.0]
 
 
+def test_policy_stays_within_the_demonstrated_actions(tmp_path):
+    """Pendulum bounds are ±2, the data only shows [−1, 0.5]: the policy may not leave it."""
+    demos, task = grid_demos(tmp_path)
+    narrow = type(demos)(
+        **{**demos.arrays(), "actions": np.clip(demos.actions, -1.0, 0.5)},
+        metadata=demos.metadata,
+    )
+    pf, _ = run_fit(narrow, task, FitConfig(iterations=30, lr=0.1), progress=False)
+    assert pf.metadata["action_low"] == [-1.0] and pf.metadata["action_high"] == [0.5]
+    obs = torch.as_tensor(np.random.default_rng(0).uniform(-8, 8, size=(2000, 3)))
+    with torch.no_grad():
+        acts = pf.net(obs)
+    assert float(acts.min()) >= -1.0 and float(acts.max()) <= 0.5
+    assert float(acts.max() - acts.min()) > 0.5  # it does use the range
+
+
 def test_bad_config_is_refused():
     with pytest.raises(NopgError):
         FitConfig(variant="x")
