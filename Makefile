@@ -39,16 +39,16 @@ demo: install
 	$(NOPG) eval $(DEMO)/mountaincar.pt --rrd out.rrd --png $(DEMO)/png --force
 	$(NOPG) export $(DEMO)/mountaincar.pt --out $(DEMO)/mountaincar.ts.pt --force
 
-# Speed and learning tables (slow: tens of minutes on 2 cores); bench-quick is a smoke run.
+# The thesis' experiments (benchmarks/results/*.md + PNGs, stitched into
+# benchmarks/RESULTS.md): a couple of hours on 2 cores. bench-quick is the smoke run.
+BENCHES := lqr_gradient pendulum_grid random_data mountaincar speed
 bench: install
-	$(PY) benchmarks/speed.py
-	$(PY) benchmarks/pendulum_grid.py
-	$(PY) benchmarks/mountaincar.py
+	for b in $(BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b || exit 1; done
+	$(PY) -m benchmarks.results
 
 bench-quick: install
-	$(PY) benchmarks/speed.py --quick --out $(DEMO)/speed.md
-	$(PY) benchmarks/pendulum_grid.py --quick --out $(DEMO)/pendulum_grid.md
-	$(PY) benchmarks/mountaincar.py --quick --out $(DEMO)/mountaincar.md
+	for b in $(BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b --quick \
+		--out $(DEMO)/bench/$$b.md || exit 1; done
 
 clean:
 	rm -rf $(VENV) $(DEMO) .pytest_cache .mypy_cache .ruff_cache

@@ -143,6 +143,34 @@ def measure(
     }
 
 
+def plot(measured: list[dict[str, Any]], path: Path) -> None:
+    """Mean update time and peak memory against n (log-log), the issue's targets dotted."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = [r["n"] for r in measured]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.6))
+    ax1.loglog(n, [r["update_ms"] for r in measured], "o-", label="update (mean)")
+    ax1.loglog(n, [r["solver_ms"] for r in measured], "s--", label="of which solver")
+    ax1.loglog([1e4, 1e5], [50, 1000], "k:", marker="x", label="targets")
+    ax1.set_xlabel("transitions n")
+    ax1.set_ylabel("ms per policy update")
+    ax1.legend(fontsize=8)
+    ax2.semilogx(n, [r["peak_rss_mb"] / 1024 for r in measured], "o-", label="peak RSS")
+    ax2.axhline(4, color="k", ls=":", label="target (10⁵)")
+    ax2.set_xlabel("transitions n")
+    ax2.set_ylabel("GB")
+    ax2.legend(fontsize=8)
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3, which="both")
+    fig.suptitle("NOPG-D on random pendulum data (3-D states)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def run_child(n: int, updates: int, threads: int | None) -> dict[str, Any]:
     """``measure(n)`` in a fresh interpreter, so that ``ru_maxrss`` is that n's alone."""
     root = Path(__file__).resolve().parents[1]
@@ -169,11 +197,14 @@ def main(argv: list[str] | None = None) -> None:
 
     from benchmarks.common import table, write_report
 
-    rows = []
+    rows, measured = [], []
     for n in QUICK_N if args.quick else FULL_N:
         r = run_child(n, updates, args.threads)
         print(f"n={n}: {r}", file=sys.stderr)
+        measured.append(r)
         rows.append([fmt.format(r[key]) for _, key, fmt in COLUMNS])
+    png = args.out.with_suffix(".png")
+    plot(measured, png)
     header = [name for name, _, _ in COLUMNS]
     body = (
         f"NOPG-D on random pendulum data (3-D states), {r['threads']} torch thread(s), "
@@ -181,7 +212,9 @@ def main(argv: list[str] | None = None) -> None:
         f"mean (and median) of {updates} updates after 2 warm-up ones, so that the mean "
         "carries the preconditioner rebuilds (every 10 updates) like a whole fit; one fresh "
         "process per n (its peak RSS includes the interpreter, torch and the recorded "
-        "data).\n\n" + table(header, rows)
+        "data). The issue's targets: 50 ms at n = 10⁴, 1 s at 10⁵ with ≤ 4 GB.\n\n"
+        + table(header, rows)
+        + f"\n\n![update time and memory against n]({png.name})\n"
     )
     write_report(args.out, "NOPG-D update time and memory", body, threads=r["threads"])
 
