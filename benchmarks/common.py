@@ -102,10 +102,32 @@ def git_head(root: Path = ROOT) -> str:
     return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
 
 
+def _dirty(root: Path = ROOT) -> bool:
+    """Whether the package (nopg_cli/) differs from the commit: then the label says so."""
+    try:
+        out = subprocess.run(
+            ["git", "status", "--porcelain", "--", "nopg_cli"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return False
+    return out.returncode == 0 and bool(out.stdout.strip())
+
+
+# Taken when a script starts, not when it writes its report: a long run must name the code
+# it imported, even if commits land while it runs.
+STARTED = datetime.now().isoformat(timespec="seconds")
+COMMIT = git_head() + (" + uncommitted nopg_cli changes" if _dirty() else "")
+
+
 def machine(threads: int | None = None) -> str:
     """One line about where the numbers came from (``threads``: torch threads, if not ours)."""
     return (
-        f"{datetime.now().isoformat(timespec='seconds')}, commit {git_head()}, "
+        f"started {STARTED}, finished {datetime.now().isoformat(timespec='seconds')}, "
+        f"commit {COMMIT}, "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs "
         f"(torch threads {threads or torch.get_num_threads()}), torch {torch.__version__}, "
         f"Python {platform.python_version()}"
