@@ -1,0 +1,57 @@
+"""Smoke test of every benchmark's --quick mode: it runs, writes its report and its plots.
+
+The numbers themselves are not asserted (speed never is; learning is checked by the
+learning tests); what could fail here is a script that crashes, writes no table, or
+points its report at a PNG it did not write.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+
+import pytest
+
+from benchmarks import results
+
+pytestmark = pytest.mark.slow
+
+# (module, extra arguments) — each script's --quick takes a minute or two on 2 cores.
+QUICK = [
+    ("benchmarks.lqr_gradient", []),
+    ("benchmarks.pendulum_grid", []),
+    ("benchmarks.random_data", ["--task", "pendulum"]),
+    ("benchmarks.random_data", ["--task", "cartpole"]),
+    ("benchmarks.mountaincar", []),
+    ("benchmarks.speed", []),
+]
+
+
+@pytest.mark.parametrize(("module", "extra"), QUICK, ids=[m + " ".join(e) for m, e in QUICK])
+def test_quick_mode_writes_a_report(module, extra, tmp_path, monkeypatch):
+    import importlib
+
+    mod = importlib.import_module(module)
+    out = tmp_path / "report.md"
+    args = ["--quick", "--out", str(out), *extra]
+    if module != "benchmarks.speed":
+        args += ["--plots", str(tmp_path)]
+    monkeypatch.setattr(sys, "argv", [module, *args])
+    mod.main(args)
+    text = out.read_text()
+    assert re.search(r"commit \w+.*, \d+ CPUs", text), text[:300]  # where the numbers came from
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "---" not in line]
+    assert len(rows) >= 2, text  # a header and at least one measured row
+    for png in re.findall(r"\]\(([^)]+\.png)\)", text):
+        assert (tmp_path / png).is_file(), f"{png} is linked but was not written"
+
+
+def test_results_stitches_sections_and_reroots_images(tmp_path):
+    (tmp_path / "pendulum_grid.md").write_text(
+        "# Pendulum\n\nmachine line\n\n| a |\n|---|\n| 1 |\n\n![plot](pendulum_grid.png)\n"
+    )
+    text = results.build(tmp_path)
+    assert "## 2. Pendulum, uniform grid (Table 1)" in text
+    assert f"]({tmp_path.name}/pendulum_grid.png)" in text
+    assert "# Pendulum\n" not in text  # its own title is replaced by the section's
+    assert "Not run yet: `lqr_gradient.md` is missing." in text
