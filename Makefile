@@ -47,8 +47,13 @@ bench: install
 	$(PY) -m benchmarks.results
 
 bench-quick: install
-	for b in $(BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b --quick \
-		--out $(DEMO)/bench/$$b.md || exit 1; done
+	mkdir -p $(DEMO)/bench
+	for b in lqr_gradient pendulum_grid mountaincar; do SDL_VIDEODRIVER=dummy $(PY) -m \
+		benchmarks.$$b --quick --out $(DEMO)/bench/$$b.md --plots $(DEMO)/bench || exit 1; done
+	for t in pendulum cartpole; do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.random_data \
+		--quick --task $$t --out $(DEMO)/bench/random_$$t.md --plots $(DEMO)/bench || exit 1; done
+	$(PY) -m benchmarks.speed --quick --out $(DEMO)/bench/speed.md
+	$(PY) -m benchmarks.results --results $(DEMO)/bench --out $(DEMO)/bench/RESULTS.md
 
 clean:
 	rm -rf $(VENV) $(DEMO) .pytest_cache .mypy_cache .ruff_cache
