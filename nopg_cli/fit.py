@@ -169,7 +169,9 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
     if ha_over is not None:
         h_a = ha_over
     else:
-        h_a = isotropic_actions(h_a, low, high)
+        # The shape follows the task's bounds (what the actuators span), the widening below
+        # the policy's range (which actions it can ask the model about).
+        h_a = isotropic_actions(h_a, *task.action_bounds())
     sf = _per_dim(cfg.state_factor, dS, "--state-factor")
     if sf is not None:
         h_s = h_s * sf
