@@ -96,13 +96,11 @@ SWEEPS = {
     ),
     "cartpole": Sweep(
         task="cartpole",
-        sizes={"d": ALL_SIZES, "s": (100, 300, 1000), "bc": ALL_SIZES},
+        sizes={"d": ALL_SIZES, "s": (100, 300, 1000, 3000), "bc": ALL_SIZES},
         skipped={
-            ("s", 3000): "timed at ≈0.15 s/update after a ≈11 s set-up (1 and 51 updates), "
-            "≈1.5 min per fit and ≈5 min for 3 seeds; the full run without it already "
-            "takes ≈18 min, NOPG-D at n = 10⁴ ≈1.7 min per fit of that",
-            ("s", 10_000): "NOPG-S costs several times NOPG-D per update (15 policy draws "
-            "per state): 3 seeds would take longer than the rest of the run",
+            ("s", 10_000): "NOPG-D takes ≈1.5 min per fit at n = 10⁴ and NOPG-S 2–4× NOPG-D "
+            "at the same n (15 policy draws per state): ≈3–6 min per fit, 10–18 min for 3 "
+            "seeds, on top of a ≈15-minute run",
         },
         metric="steps balanced (of 10⁴)",
         thesis=(
@@ -116,12 +114,13 @@ SWEEPS = {
             "20, policy output 5·tanh (±5 V, the data's range) where ours spans ±24 V."
         ),
         note=(
-            "Why rows fall short: random data hold few falls (terminal transitions), and the "
+            "Why rows fall short: the model rates every policy near the 1/(1−γ) = 100 "
+            "ceiling (Ĵ) whatever its rollouts do (discounted return). Random data hold few "
+            "falls — terminal transitions: none at n ≤ 300, ≈3 per 10³ above — and the "
             "kernel model's rows are normalised over data neighbours, so a policy that drives "
-            "the pole out of the data's states — or the voltage out of the data's ±5 V — "
-            "is still modelled as staying in the data, near the 1/(1−γ) = 100 ceiling. "
-            "Compare Ĵ with the rollouts' discounted return, and the share of rollout "
-            "actions at the ±24 V bound."
+            "the pole out of the data's states is still modelled as staying among them. With "
+            "Ĵ flat, where a fit ends is close to chance: see min / max. (The fit keeps the "
+            "policy inside the data's ±5 V, so 'at bound', against the task's ±24 V, is 0.)"
         ),
     ),
 }
@@ -382,7 +381,7 @@ def run_task(args: argparse.Namespace, name: str) -> None:
         f"(including bandwidth CV and neighbour search for NOPG), on 2 cores shared with "
         f"other jobs. 'Ĵ (model)' is the fitted model's estimate of the discounted return "
         f"(γ = {task.gamma}) from μ₀, 'discounted return' the rollouts' actual one, 'at "
-        f"bound' the share of rollout actions within 1% of the action bounds. Whole run: "
+        f"bound' the share of rollout actions within 1% of the task's action bounds. Whole run: "
         f"{total_s / 60:.1f} min.",
         table(header, rows),
         sweep.note if marked else "",
