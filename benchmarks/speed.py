@@ -204,6 +204,7 @@ def main(argv: list[str] | None = None) -> None:
         measured.append(r)
         rows.append([fmt.format(r[key]) for _, key, fmt in COLUMNS])
     png = args.out.with_suffix(".png")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     plot(measured, png)
     header = [name for name, _, _ in COLUMNS]
     body = (
