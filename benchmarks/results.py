@@ -47,6 +47,10 @@ def build(results: Path) -> str:
         "machine it ran on; rows below the thesis are marked ▼ with a line on why.\n",
     ]
     parts += [section(results / f"{stem}.md", title, prefix) for stem, title in SECTIONS]
+    parts.append(
+        "Fit wall time of every experiment above is its table's `fit s` column (the LQR "
+        "section gives ms per gradient estimate and the model build per dataset).\n"
+    )
     return "\n".join(parts)
 
 
