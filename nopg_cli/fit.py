@@ -33,7 +33,8 @@ def kernel_dtype(precision: str, n: int) -> torch.dtype:
     "auto" is float64 while Λ is factorised exactly (n ≤ ``DIRECT_MAX_N``) and float32 once
     it is solved iteratively: the solver stops at a relative residual of 1e-4, so float64
     weights (1e-16) would buy nothing there, while float32 halves the memory traffic and
-    runs the elementwise kernels 2–3× faster. The solve itself always runs in float64.
+    runs the elementwise kernels 2–3× faster; the Krylov solve then runs in float32 too
+    (``solve_bellman`` follows P̂'s dtype) and returns float64 q and μ.
     """
     if precision == "auto":
         return torch.float32 if n > DIRECT_MAX_N else torch.float64
