@@ -9,7 +9,7 @@ updates after 2 warm-up ones, so it carries its share of the preconditioner rebu
 10 updates) as a whole fit does; the median is shown too. "solver" is the ``solve_bellman``
 part of an update (mean), "iterations" BiCGSTAB's per system (mean).
 
-    python -m benchmarks.speed [--quick] [--out benchmarks/speed.md]
+    python -m benchmarks.speed [--quick] [--threads T] [--out benchmarks/results/speed.md]
 """
 
 from __future__ import annotations
