@@ -18,10 +18,13 @@ With a tenth of the entries its ILU builds ~20× faster than that of Λ (10⁴ r
 0.09 s against 1.7 s; 10⁵ × 124: the full ILU took 205 s) and costs half as much to apply,
 so it is rebuilt from the current P̂ every 10 updates and never goes stale: 10⁴ pendulum
 transitions over 100 updates needed 5.3 BiCGSTAB iterations per system, where an ILU of the
-full Λ rebuilt every 50 updates needed 4.7 and cost 2.7× the time.
+full Λ rebuilt every 50 updates needed 4.7 and cost 2.7× the time. q's and μ's solves run
+on two threads (10⁵ rows: 951 → 697 ms per update).
 """
 
 from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import scipy.sparse as sp
@@ -119,11 +122,25 @@ def solve_bellman(
     def explicit(A: sp.spmatrix):
         return lambda: sp.identity(n, format="csc", dtype=dt) - g * A
 
+    # The two systems are independent, and scipy's sparse products and SuperLU solves release
+    # the GIL, so μ's solve runs on a second thread while q's runs here (the torch work is
+    # idle meanwhile). Each solve is sequential in itself: the result is the same either way.
+    mu_job = _pool().submit(_iterative, lam_t, eps0.astype(dt), mu0, rtol, explicit(PT), M_t)
     q, it_q = _iterative(lam, r.astype(dt), q0, rtol, explicit(P), M)
-    mu, it_mu = _iterative(lam_t, eps0.astype(dt), mu0, rtol, explicit(PT), M_t)
+    mu, it_mu = mu_job.result()
     if precond is not None:
         precond.report(max(it_q, it_mu))
     return q.astype(np.float64), mu.astype(np.float64)
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nopg-solve")
+    return _POOL
 
 
 def _iterative(
