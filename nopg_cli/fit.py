@@ -150,9 +150,11 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
         raise NopgError(
             "needs at least 2 transitions to fit", demos.files[0] if demos.files else None
         )
-    if A.shape[1] != len(task.action_bounds()[0]):
-        n_task = len(task.action_bounds()[0])
-        raise NopgError(f"actions have {A.shape[1]} dimensions, task {task.name} has {n_task}")
+    task_low, task_high = task.action_bounds()
+    if A.shape[1] != len(task_low):
+        raise NopgError(
+            f"actions have {A.shape[1]} dimensions, task {task.name} has {len(task_low)}"
+        )
     low, high = policy_bounds(task, A)
     obs_dim = task.spaces()[0].shape[0]
     if S.shape[1] != obs_dim:
@@ -172,7 +174,7 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
     else:
         # The shape follows the task's bounds (what the actuators span), the widening below
         # the policy's range (which actions it can ask the model about).
-        h_a = isotropic_actions(h_a, *task.action_bounds())
+        h_a = isotropic_actions(h_a, task_low, task_high)
     sf = _per_dim(cfg.state_factor, dS, "--state-factor")
     if sf is not None:
         h_s = h_s * sf
