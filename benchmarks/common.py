@@ -51,6 +51,16 @@ def record(task: Task | str, source: str, seed: int, noise: float = 0.0, **how) 
     return from_episodes(session.episodes, session.metadata)
 
 
+def figure(size: tuple[float, float] = (6.4, 4.4)):
+    """A matplotlib figure on the Agg canvas (no display, no pyplot state), 120 dpi."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=size, dpi=120, layout="constrained")
+
+
 def mean_ci(values) -> tuple[float, float]:
     """Mean and the half-width of its 95% t-interval (nan for fewer than 2 values)."""
     x = np.asarray(values, dtype=np.float64)

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 import nopg_cli.tasks.lqr as lqr_task
-from benchmarks.common import fmt_ci, mean_ci, record, table, write_report
+from benchmarks.common import figure, fmt_ci, mean_ci, record, table, write_report
 from nopg_cli.demos import Demos
 from nopg_cli.envs.lqr import GAMMA, X0, A, B, Q, R, lqr_return, lqr_return_torch
 from nopg_cli.fit import DTYPE, FitConfig, Prepared, prepare
@@ -468,16 +468,6 @@ def summary_rows(res: Results) -> tuple[list[list[object]], list[list[object]]]:
 
 
 # -- plots --------------------------------------------------------------------------------
-def _figure(size: tuple[float, float]):
-    """A figure on the Agg canvas (no display, no pyplot state)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
-    return Figure(figsize=size, dpi=120, layout="constrained")
-
-
 def return_grid(k1: np.ndarray, k2: np.ndarray) -> np.ndarray:
     """(len(k2), len(k1)) exact return J(diag(k1, k2)) from x₀; −inf where unstable.
 
@@ -522,7 +512,7 @@ def _contour(ax, points: np.ndarray, k_opt: np.ndarray) -> None:
 def plot_contour(path: Path, res: Results, k_opt: np.ndarray) -> Path:
     """Fig. 5 analogue, two panels (deterministic, stochastic): the evaluation path on the
     return's isolines, with each estimator's unit direction (dataset 0) at every point."""
-    fig = _figure((11.0, 4.8))
+    fig = figure((11.0, 4.8))
     every = max(1, len(res.path) // 10)  # about 10 arrows per estimator stay readable
     at = res.path[::every]
     length = 0.08 * float(np.linalg.norm(np.ptp(res.path, axis=0)) + 1.0)
@@ -555,7 +545,7 @@ def plot_contour(path: Path, res: Results, k_opt: np.ndarray) -> Path:
 
 def plot_own_paths(path: Path, res: Results, k_opt: np.ndarray) -> Path:
     """Each estimator's own Adam path from the start (dataset 0), as Fig. 5's arrow paths."""
-    fig = _figure((11.0, 4.8))
+    fig = figure((11.0, 4.8))
     steps = max(len(p) for p in res.own.values()) - 1
     for col, (variant, title) in enumerate((("d", "deterministic"), ("s", "stochastic"))):
         ax = fig.add_subplot(1, 2, col + 1)
@@ -579,7 +569,7 @@ def plot_own_paths(path: Path, res: Results, k_opt: np.ndarray) -> Path:
 
 def plot_curves(path: Path, res: Results) -> Path:
     """Cosine and relative error vs path point, mean ± 95% t-interval over datasets."""
-    fig = _figure((11.0, 4.8))
+    fig = figure((11.0, 4.8))
     axes = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     x = np.arange(len(res.path))
     for name, (variant, colour, _) in ESTIMATORS.items():

@@ -26,7 +26,16 @@ import numpy as np
 import torch
 
 from benchmarks.baselines import behaviour_cloning
-from benchmarks.common import RESULTS, fmt_ci, git_head, mean_ci, record, table, write_report
+from benchmarks.common import (
+    RESULTS,
+    figure,
+    fmt_ci,
+    git_head,
+    mean_ci,
+    record,
+    table,
+    write_report,
+)
 from nopg_cli.demos import Demos
 from nopg_cli.evaluate import Episode, policy_actions, rollout
 from nopg_cli.fit import FitConfig, run_fit
@@ -123,19 +132,9 @@ def pick_trajectories(evals: list[Episode]) -> list[Episode]:
     return [side[0] for side in (right, left) if side]
 
 
-def _figure(size: tuple[float, float] = (6.4, 4.4)):
-    """A figure on the Agg canvas (no display, no pyplot state)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
-    return Figure(figsize=size, dpi=120, layout="constrained")
-
-
 def plot_steps(path: Path, counts: list[int], runs: dict[int, list[Run]], title: str) -> Path:
     """Fig. 11 analogue: mean steps (± 95% t-interval over seeds) vs number of demos."""
-    fig = _figure()
+    fig = figure()
     ax = fig.add_subplot()
     series = (
         ("steps", "NOPG-D", "C0"),
@@ -166,7 +165,7 @@ def plot_steps(path: Path, counts: list[int], runs: dict[int, list[Run]], title:
 
 def plot_phase(path: Path, run: Run, title: str) -> Path:
     """Fig. 13 analogue: NOPG-D evaluation runs in the (x, ẋ) plane over the demonstrations."""
-    fig = _figure()
+    fig = figure()
     ax = fig.add_subplot()
     for i, p in enumerate(demo_paths(run.demos)):
         ax.plot(p[:, 0], p[:, 1], color="0.6", lw=0.7, label="demonstrations" if i == 0 else None)

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from benchmarks.baselines import behaviour_cloning
-from benchmarks.common import RESULTS, fmt_ci, mean_ci, record, table, write_report
+from benchmarks.common import RESULTS, figure, fmt_ci, mean_ci, record, table, write_report
 from nopg_cli.evaluate import policy_actions, rollout
 from nopg_cli.fit import FitConfig, run_fit
 from nopg_cli.tasks import get_task
@@ -57,12 +57,8 @@ def run_one(shape: tuple[int, ...], variant: str, seed: int, iterations: int | N
 
 def plot(results: dict[str, dict[int, list[float]]], path: Path) -> None:
     """Return (mean ± 95% CI over seeds) against grid size per method, thesis dashed."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig = figure((6.4, 4.2))
+    ax = fig.add_subplot()
     for method, by_n in results.items():
         ns = sorted(by_n)
         stats = [mean_ci(by_n[n]) for n in ns]
@@ -80,9 +76,7 @@ def plot(results: dict[str, dict[int, list[float]]], path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("Pendulum from grid data (thesis Table 1)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    fig.savefig(path)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -33,13 +33,12 @@ import numpy as np
 import torch
 
 from benchmarks.baselines import behaviour_cloning
-from benchmarks.common import fmt_ci, mean_ci, record, table, write_report
+from benchmarks.common import RESULTS, figure, fmt_ci, mean_ci, record, table, write_report
 from nopg_cli.evaluate import policy_actions, rollout
 from nopg_cli.fit import FitConfig, run_fit
 from nopg_cli.policy import PolicyNet
 from nopg_cli.tasks import Task, get_task
 
-RESULTS = Path(__file__).with_name("results")
 METHODS = ("d", "s", "bc")
 LABELS = {"d": "NOPG-D", "s": "NOPG-S", "bc": "BC"}
 QUICK_SIZES = (100, 300)
@@ -283,13 +282,8 @@ def plot(sweep: Sweep, stats: Curves, out: Path) -> Path:
     With 3 seeds a t-band is wide (t = 4.3) and runs past what the metric can be; it is
     clipped to the metric's range (return ≤ 0, 0 ≤ steps ≤ 10⁴) so the axis stays readable.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
     low, high = (None, 0.0) if sweep.task == "pendulum" else (0.0, 10_000.0)
-    fig = Figure(figsize=(6.4, 4.4), dpi=120, layout="constrained")
+    fig = figure((6.4, 4.4))
     ax = fig.add_subplot()
     for i, method in enumerate(METHODS):
         if method not in stats:

@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import RESULTS, figure, record, table, write_report
+
 FULL_N = (1_000, 3_000, 10_000, 30_000, 100_000)
 QUICK_N = (1_000, 10_000)
 COLUMNS = (  # (header, key of measure()'s result, format)
@@ -53,7 +55,6 @@ def measure(
     if threads:
         torch.set_num_threads(threads)
 
-    from benchmarks.common import record
     from nopg_cli.fit import FitConfig, kernel_dtype, prepare
     from nopg_cli.nopg import objective
     from nopg_cli.nopg import solve as solve_mod
@@ -145,13 +146,9 @@ def measure(
 
 def plot(measured: list[dict[str, Any]], path: Path) -> None:
     """Mean update time and peak memory against n (log-log), the issue's targets dotted."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     n = [r["n"] for r in measured]
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.6))
+    fig = figure((9, 3.6))
+    ax1, ax2 = fig.subplots(1, 2)
     ax1.loglog(n, [r["update_ms"] for r in measured], "o-", label="update (mean)")
     ax1.loglog(n, [r["solver_ms"] for r in measured], "s--", label="of which solver")
     ax1.loglog([1e4, 1e5], [50, 1000], "k:", marker="x", label="targets")
@@ -166,9 +163,7 @@ def plot(measured: list[dict[str, Any]], path: Path) -> None:
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3, which="both")
     fig.suptitle("NOPG-D on random pendulum data (3-D states)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    fig.savefig(path)
 
 
 def run_child(n: int, updates: int, threads: int | None) -> dict[str, Any]:
@@ -185,7 +180,7 @@ def run_child(n: int, updates: int, threads: int | None) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="n = 1e3 and 1e4 only")
-    p.add_argument("--out", type=Path, default=Path(__file__).with_name("results") / "speed.md")
+    p.add_argument("--out", type=Path, default=RESULTS / "speed.md")
     p.add_argument("--updates", type=int, default=None, help="timed updates per n")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
@@ -194,8 +189,6 @@ def main(argv: list[str] | None = None) -> None:
     if args.child is not None:
         print(json.dumps(measure(args.child, updates, args.threads)))
         return
-
-    from benchmarks.common import table, write_report
 
     rows, measured = [], []
     for n in QUICK_N if args.quick else FULL_N:
