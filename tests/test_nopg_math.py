@@ -13,7 +13,13 @@ import torch
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, silverman
 from nopg_cli.nopg.kernels import epsilon, log_gauss
 from nopg_cli.nopg.neighbours import state_neighbours
-from nopg_cli.nopg.objective import build_model, evaluate, sparse_rows, transition_rows
+from nopg_cli.nopg.objective import (
+    build_model,
+    evaluate,
+    initial_weights,
+    sparse_rows,
+    transition_rows,
+)
 from nopg_cli.nopg.solve import transition_matrix
 from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k, top_k
 from nopg_cli.policy import make_policy
@@ -210,6 +216,37 @@ def test_deterministic_fast_path_equals_top_k_of_full_rows(k):
     assert torch.isfinite(g).all()
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("da", [1, 2])
+def test_deterministic_gradient_equals_autograd_through_rows(dtype, da):
+    """NOPG-D's closed-form P̂ gradient (policy_pull) = autograd of γ μ̄ᵀP̂(θ)q̄ through the
+    top-k rows, with terminal rows, k < K and actions far from 0."""
+    S, A, R, S2, T, mu0 = tiny_data(n=40, da=da, seed=4)
+    A = A + 30.0  # actions far from 0, as volts or torques are
+    h_a = np.full(da, 0.5)
+    model = setup_model(S, A, R, S2, T, mu0, np.array([0.7, 0.9]), h_a, 0.9, K=16)
+    model = model.to(None, dtype)
+    net = make_policy("d", S, np.full(da, 29.0), np.full(da, 31.0), seed=1)
+    params = list(net.parameters())
+    next_s, mu0_s = torch.as_tensor(S2), torch.as_tensor(mu0)
+    k = 9
+    ev = evaluate(model, net.draws(next_s, None), net.draws(mu0_s, None), k)
+    fast = torch.autograd.grad(ev.surrogate, params)
+    # Reference: the same surrogate with the rows in the graph (the NOPG-S code path).
+    act_next = net.draws(next_s, None).to(dtype)
+    vals, cols = sparse_rows(model, act_next, k)
+
+    eps0 = initial_weights(model, net.draws(mu0_s, None).to(dtype))
+    q, mu = (torch.as_tensor(x, dtype=dtype) for x in (ev.q, ev.mu))
+    ref_value = eps0 @ q + model.gamma * (mu.unsqueeze(1) * vals * q[cols]).sum()
+    ref = torch.autograd.grad(ref_value, params)
+    assert float(ev.surrogate.detach()) == pytest.approx(float(ref_value.detach()), rel=1e-5)
+    tol = 1e-10 if dtype == torch.float64 else 1e-4
+    for f, r in zip(fast, ref, strict=True):
+        torch.testing.assert_close(f, r, rtol=tol, atol=tol * float(r.abs().max()))
+    assert max(float(r.abs().max()) for r in ref) > 0
+
+
 def test_iterative_solver_matches_direct(monkeypatch):
     import nopg_cli.nopg.solve as solve
 
@@ -240,6 +277,54 @@ def test_iterative_solver_matches_direct(monkeypatch):
     assert np.linalg.norm(lam.T @ mu4 - e0) <= 2e-4 * np.linalg.norm(e0)
     dense = np.eye(n) - 0.97 * P.toarray()
     np.testing.assert_allclose(dense @ q1, r, atol=1e-9)
+
+
+def test_skeleton_ilu_approximates_the_inverse_in_original_order():
+    """The RCM-permuted ILU is applied in the caller's order: on a P whose rows keep ≤ m
+    entries the skeleton is P itself, so M⁻¹ ≈ Λ⁻¹ and M⁻ᵀ ≈ Λ⁻ᵀ closely."""
+    from nopg_cli.nopg.solve import SkeletonILU
+
+    rng = np.random.default_rng(1)
+    n, k = 300, 4
+    # Local averaging like P̂'s: each sample's k nearest on a line, in shuffled order.
+    x = rng.permutation(n).astype(float)
+    cols = np.argsort(np.abs(x[:, None] - x[None, :]), axis=1)[:, :k].astype(np.int32)
+    vals = np.exp(-0.5 * (x[:, None] - x[cols]) ** 2)
+    vals /= vals.sum(axis=1, keepdims=True)
+    P = transition_matrix(vals, cols, n)
+    assert P.indices.dtype == np.int32
+    lam = (sp.identity(n) - 0.9 * P).toarray()
+    M = SkeletonILU(m=8).get(P, 0.9)
+    assert not np.array_equal(M.perm, np.arange(n))  # a real reordering is exercised
+    v = rng.normal(size=n)
+    np.testing.assert_allclose(lam @ M.solve(v), v, atol=0.05 * np.abs(v).max())
+    np.testing.assert_allclose(lam.T @ M.solve(v, "T"), v, atol=0.05 * np.abs(v).max())
+
+
+def test_warm_starts_extrapolate_smooth_paths():
+    from nopg_cli.nopg.solve import WarmStarts
+
+    w = WarmStarts()
+    assert w.guess() is None
+    path = [(np.array([t * t, 1.0]), np.array([2.0 * t, -t])) for t in range(5)]
+    w.push(*path[0])
+    np.testing.assert_array_equal(w.guess()[0], path[0][0])  # one point: itself
+    w.push(*path[1])
+    np.testing.assert_array_equal(w.guess()[1], 2 * path[1][1] - path[0][1])  # linear
+    for t in (2, 3):
+        w.push(*path[t])
+    q, mu = w.guess()  # a quadratic through the last three is exact on a quadratic path
+    np.testing.assert_allclose(q, path[4][0])
+    np.testing.assert_allclose(mu, path[4][1])
+
+
+def test_by_halves_equals_one_call():
+    from nopg_cli.nopg.threads import by_halves
+
+    rows = np.random.default_rng(0).normal(size=(5_001, 16))
+    np.testing.assert_array_equal(
+        by_halves(lambda x: np.argsort(x, axis=1), rows), np.argsort(rows, axis=1)
+    )
 
 
 def test_skeleton_keeps_the_largest_entries_renormalised():

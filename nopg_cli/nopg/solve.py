@@ -3,7 +3,7 @@
 P̂ is sparse (k entries a row), so Λ is too; it is never inverted. Small systems use a
 sparse LU factorisation (exact, one factorisation for both solves). Larger ones use
 BiCGSTAB on the operator x ↦ x − γP̂x (and its transpose), warm-started from the previous
-update's solution, which changes little between policy steps, with GMRES and then LU as
+updates' solutions, which change little between policy steps, with GMRES and then LU as
 fallbacks if it does not converge. Measured on 10⁴ rows × 84 entries: LU 3.4 s, cold
 BiCGSTAB 0.17 s, warm 0.03 s (rtol 1e-6, relative error of q ≈ 5e-6). A fit stops at a
 relative residual of 1e-4: over 100 updates on 10⁴ pendulum transitions Ĵ ended at −179.051
@@ -14,30 +14,38 @@ fit preconditions them with an incomplete LU of a *skeleton* of Λ (``SkeletonIL
 Λₘ = I − γPₘ, where Pₘ keeps the m = 8 largest entries of each row of P̂, renormalised.
 Pₘ is a local averaging operator like P̂, so it shares the slow, smooth modes that make Λ
 ill-conditioned (eigenvalues near 1 − γ); what it misses is rough, which Λ does not amplify.
-With a tenth of the entries its ILU builds ~20× faster than that of Λ (10⁴ rows × 91:
-0.09 s against 1.7 s; 10⁵ × 124: the full ILU took 205 s) and costs half as much to apply,
-so it is rebuilt from the current P̂ every 10 updates and never goes stale: 10⁴ pendulum
-transitions over 100 updates needed 5.3 BiCGSTAB iterations per system, where an ILU of the
-full Λ rebuilt every 50 updates needed 4.7 and cost 2.7× the time. q's and μ's solves run
-on two threads (10⁵ rows: 951 → 697 ms per update).
+Its rows and columns are first put in reverse Cuthill–McKee order (neighbours in state
+space next to each other), which keeps the factors banded: at 10⁵ rows × 124 entries the
+ILU (drop tolerance 1e-2) builds in 0.7 s, against 1.4 s for the skeleton in SuperLU's own
+COLAMD order and 205 s for an ILU of the full Λ. It is rebuilt from the current P̂ every 10
+updates, so it never goes stale. Each solve starts from a quadratic extrapolation of the
+last three solutions (``WarmStarts``). On 10⁴ pendulum transitions BiCGSTAB then needs 4.0
+iterations per system (6.5 with the COLAMD-ordered ILU and the last solution as the
+start); at 10⁵, 6.1. q's and μ's solves run on two threads (``threads``).
 """
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+from nopg_cli.nopg.threads import worker
 
 DIRECT_MAX_N = 2_000
 ITERATIVE_RTOL = 1e-4
 
 
 def transition_matrix(vals: np.ndarray, cols: np.ndarray, n: int) -> sp.csr_matrix:
-    """P̂ as CSR from per-row values and distinct columns, both (n, k)."""
+    """P̂ as CSR from per-row values and distinct columns, both (n, k).
+
+    int32 columns (with n·k < 2³¹) are taken as they are; scipy would otherwise copy them
+    into int32 itself.
+    """
     k = vals.shape[1]
-    indptr = np.arange(0, n * k + 1, k, dtype=np.int64)
+    small = cols.dtype == np.int32 and n * k < 2**31
+    indptr = np.arange(0, n * k + 1, k, dtype=np.int32 if small else np.int64)
     return sp.csr_matrix((vals.ravel(), cols.ravel(), indptr), shape=(n, n))
 
 
@@ -58,6 +66,17 @@ def skeleton(P: sp.csr_matrix, m: int) -> sp.csr_matrix:
     return sp.csr_matrix((v.ravel(), c.ravel(), np.arange(0, n * m + 1, m)), shape=(n, n))
 
 
+class PermutedILU:
+    """M⁻¹ ≈ Λ⁻¹ from an incomplete LU of Λ's rows and columns reordered by ``perm``:
+    Λ[perm][:, perm] ≈ LU, so Λ⁻¹v ≈ (LU)⁻¹(v[perm]) put back in place (and likewise Λ⁻ᵀ)."""
+
+    def __init__(self, ilu: spla.SuperLU, perm: np.ndarray) -> None:
+        self.ilu, self.perm, self.inverse = ilu, perm, np.argsort(perm)
+
+    def solve(self, v: np.ndarray, trans: str = "N") -> np.ndarray:
+        return self.ilu.solve(v[self.perm], trans)[self.inverse]
+
+
 class SkeletonILU:
     """An incomplete LU of the skeleton Λₘ = I − γPₘ (module docstring), kept across the
     policy updates of one fit and rebuilt every ``refresh`` updates, or at the next update
@@ -65,18 +84,31 @@ class SkeletonILU:
 
     def __init__(self, m: int = 8, refresh: int = 10, slow: int = 15) -> None:
         self.m, self.refresh, self.slow = m, refresh, slow
-        self.ilu: spla.SuperLU | None = None
+        self.ilu: PermutedILU | None = None
         self.age = 0
 
-    def get(self, P: sp.csr_matrix, gamma: float) -> spla.SuperLU:
+    def get(self, P: sp.csr_matrix, gamma: float) -> PermutedILU:
         """The preconditioner for Λ = I − γP; built from this P when a rebuild is due."""
         if self.ilu is None or self.age >= self.refresh:
             n = P.shape[0]
             eye = sp.identity(n, format="csr", dtype=P.dtype)
-            lam = (eye - P.dtype.type(gamma) * skeleton(P, self.m)).tocsc()
+            lam = (eye - P.dtype.type(gamma) * skeleton(P, self.m)).tocsr()
+            # Samples come in trajectory order; reverse Cuthill–McKee on Λₘ's symmetrised
+            # pattern puts neighbours in state space next to each other, so the factors stay
+            # banded. With it, SuperLU's own column ordering is not needed (10⁵ rows: 0.7 s
+            # against 1.4 s with COLAMD, and fewer iterations).
+            perm = reverse_cuthill_mckee((lam + lam.T).tocsr(), symmetric_mode=True)
+            perm = np.asarray(perm, dtype=np.intp)
             # Λ is strictly diagonally dominant by rows (1 − γPᵢᵢ > γ Σⱼ≠ᵢ Pᵢⱼ as γ < 1),
             # so elimination needs no pivoting; skipping it builds ~20 % faster.
-            self.ilu = spla.spilu(lam, drop_tol=1e-3, fill_factor=5, diag_pivot_thresh=0.0)
+            ilu = spla.spilu(
+                lam[perm][:, perm].tocsc(),
+                drop_tol=1e-2,
+                fill_factor=5,
+                diag_pivot_thresh=0.0,
+                permc_spec="NATURAL",
+            )
+            self.ilu = PermutedILU(ilu, perm)
             self.age = 0
         self.age += 1
         return self.ilu
@@ -84,6 +116,31 @@ class SkeletonILU:
     def report(self, iterations: int) -> None:
         if iterations > self.slow:
             self.age = self.refresh  # stale: rebuild on the next update
+
+
+class WarmStarts:
+    """The last (q, μ) of a fit's solves, extrapolated as the next solve's starting point.
+
+    Adam moves θ smoothly, so q and μ follow smooth paths over the updates; a quadratic
+    through the last three solutions starts the next solve closer than the last one does
+    (10⁴ pendulum transitions: 4.7 BiCGSTAB iterations per system against 6.5). It is only
+    a starting point: each solve still runs to its tolerance.
+    """
+
+    def __init__(self) -> None:
+        self.history: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def push(self, q: np.ndarray, mu: np.ndarray) -> None:
+        self.history = [*self.history[-2:], (q, mu)]
+
+    def guess(self) -> tuple[np.ndarray, np.ndarray] | None:
+        h = self.history
+        if not h:
+            return None
+        weights = {1: (1.0,), 2: (-1.0, 2.0), 3: (1.0, -3.0, 3.0)}[len(h)]
+        return tuple(  # type: ignore[return-value]
+            sum(w * x[i] for w, x in zip(weights, h, strict=True)) for i in (0, 1)
+        )
 
 
 def solve_bellman(
@@ -125,22 +182,12 @@ def solve_bellman(
     # The two systems are independent, and scipy's sparse products and SuperLU solves release
     # the GIL, so μ's solve runs on a second thread while q's runs here (the torch work is
     # idle meanwhile). Each solve is sequential in itself: the result is the same either way.
-    mu_job = _pool().submit(_iterative, lam_t, eps0.astype(dt), mu0, rtol, explicit(PT), M_t)
+    mu_job = worker().submit(_iterative, lam_t, eps0.astype(dt), mu0, rtol, explicit(PT), M_t)
     q, it_q = _iterative(lam, r.astype(dt), q0, rtol, explicit(P), M)
     mu, it_mu = mu_job.result()
     if precond is not None:
         precond.report(max(it_q, it_mu))
     return q.astype(np.float64), mu.astype(np.float64)
-
-
-_POOL: ThreadPoolExecutor | None = None
-
-
-def _pool() -> ThreadPoolExecutor:
-    global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nopg-solve")
-    return _POOL
 
 
 def _iterative(

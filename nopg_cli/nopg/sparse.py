@@ -6,20 +6,26 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from nopg_cli.nopg.threads import by_halves
+
 
 def top_positions(scores: Tensor, k: int) -> Tensor:
     """(m, k) positions of each row's ``k`` largest scores (m, K), in no particular order.
 
     Not differentiable (a selection). On the CPU numpy's introselect is 2–3× faster than
-    ``torch.topk`` for the k ≈ K/2…K these rows keep (10⁵ × 128: 72 ms against 190 ms).
+    ``torch.topk`` for the k ≈ K/2…K these rows keep (10⁵ × 128: 72 ms against 190 ms), and
+    it runs on two threads, half the rows each (35 ms).
     """
     K = scores.shape[1]
     if k >= K:
         return torch.arange(K, device=scores.device).expand(scores.shape[0], K)
     if scores.device.type != "cpu":
         return torch.topk(scores.detach(), k, dim=1, sorted=False).indices
-    part = np.argpartition(scores.detach().numpy(), K - k, axis=1)[:, K - k :]
-    return torch.from_numpy(np.ascontiguousarray(part)).to(torch.int64)
+
+    def top(rows: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(np.argpartition(rows, K - k, axis=1)[:, K - k :])
+
+    return torch.from_numpy(by_halves(top, scores.detach().numpy())).to(torch.int64)
 
 
 def top_k(eps: Tensor, idx: Tensor, k: int) -> tuple[Tensor, Tensor]:
