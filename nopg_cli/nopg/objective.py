@@ -1,8 +1,11 @@
 """One NOPG evaluation: sparse P̂(θ), ε₀(θ), the closed-form q and μ, Ĵ and its gradient.
 
-Algorithm 1, lines 2–6. The gradient of Eq. 45 is obtained by automatic differentiation of
-the surrogate  L(θ) = ε₀(θ)ᵀq̄ + γ μ̄ᵀP̂(θ)q̄  with q̄ and μ̄ held fixed: ∇L = (∂ε₀ᵀ)q +
-γ μᵀ(∂P̂)q, exactly Eq. 45, at the cost of one backward pass over the n·k kept entries.
+Algorithm 1, lines 2–6. The gradient of Eq. 45 is that of the surrogate
+L(θ) = ε₀(θ)ᵀq̄ + γ μ̄ᵀP̂(θ)q̄  with q̄ and μ̄ held fixed: ∇L = (∂ε₀ᵀ)q + γ μᵀ(∂P̂)q, exactly
+Eq. 45. NOPG-S gets it by automatic differentiation through its rows. NOPG-D's rows are a
+softmax over logits ℓᵢⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − π(s′ᵢ))/h‖², so the P̂ term has a closed form
+per next state (``policy_pull``) and only the policy network is differentiated — no
+autograd graph over the n·k kept entries, which at 10⁵ rows cost more than the forward.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 import torch
 from torch import Tensor
 
@@ -23,16 +27,19 @@ from nopg_cli.nopg.sparse import top_k, top_positions
 class Model:
     """Everything about the data that does not change with θ.
 
-    rewards (n,), terminal (n,) bool, nbr_actions_next (n, K, dA) and nbr_actions_mu0
-    (N0, K, dA) the candidates' actions, ``next_nb`` / ``mu0_nb`` their neighbourhoods, h_a (dA,).
+    actions (n, dA) the aⱼ, rewards (n,), terminal (n,) bool, nbr_actions_next (n, K, dA)
+    and nbr_actions_mu0 (N0, K, dA) the candidates' actions, ``next_nb`` / ``mu0_nb`` their
+    neighbourhoods, next_cols32 (n, K) ``next_nb.idx`` as int32 (P̂'s CSR columns), h_a (dA,).
     """
 
+    actions: Tensor
     rewards: Tensor
     terminal: Tensor
     next_nb: Neighbours
     mu0_nb: Neighbours
     nbr_actions_next: Tensor
     nbr_actions_mu0: Tensor
+    next_cols32: Tensor
     h_a: Tensor
     gamma: float
 
@@ -60,12 +67,14 @@ class Model:
             return Neighbours(idx=x.idx.to(device), log_psi=f(log_psi))
 
         return Model(
+            actions=f(self.actions),
             rewards=f(self.rewards),
             terminal=self.terminal.to(device),
             next_nb=nb(self.next_nb),
             mu0_nb=nb(self.mu0_nb),
             nbr_actions_next=f(self.nbr_actions_next),
             nbr_actions_mu0=f(self.nbr_actions_mu0),
+            next_cols32=self.next_cols32.to(device),
             h_a=f(self.h_a),
             gamma=self.gamma,
         )
@@ -86,12 +95,14 @@ def build_model(
 ) -> Model:
     """actions: (n, dA) the a_j; neighbourhoods of the n next states and of N0 μ₀ draws."""
     return Model(
+        actions=actions,
         rewards=rewards,
         terminal=terminal,
         next_nb=next_nb,
         mu0_nb=mu0_nb,
         nbr_actions_next=actions[next_nb.idx],
         nbr_actions_mu0=actions[mu0_nb.idx],
+        next_cols32=next_nb.idx.to(torch.int32),
         h_a=h_a,
         gamma=gamma,
     )
@@ -124,20 +135,68 @@ def initial_weights(model: Model, act_mu0: Tensor) -> Tensor:
     return out.index_add(0, model.mu0_nb.idx.reshape(-1), eps.reshape(-1)) / eps.shape[0]
 
 
+def deterministic_logits(model: Model, act_next: Tensor) -> Tensor:
+    """NOPG-D's row logits ℓᵢⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − π(s′ᵢ))/h‖² over the K candidates,
+    (n, K); act_next: (n, 1, dA). P̂ᵢ is their softmax: the Gaussian's normalising constant
+    is the same for every j and cancels. One fused multiply-add per action dimension.
+    """
+    act = act_next[:, 0, :]
+    logits = model.next_nb.log_psi
+    for d in range(act.shape[1]):
+        z = model.nbr_actions_next[:, :, d] - act[:, d : d + 1]
+        logits = torch.addcmul(logits, z, z, value=-0.5 / float(model.h_a[d]) ** 2)
+    return logits
+
+
+def deterministic_rows(model: Model, act_next: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """NOPG-D's kept entries before the terminal mask: values (n, k) and their positions
+    among the K candidates (n, k). act_next: (n, 1, dA).
+
+    ε_j ∝ exp(ℓ_j), so the renormalised top k of a row's softmax is the softmax of its top k
+    logits. Differentiable in ``act_next``; ``evaluate`` calls it without a graph.
+    """
+    logits = deterministic_logits(model, act_next)
+    pos = top_positions(logits, k)
+    if k < logits.shape[1]:
+        logits = torch.gather(logits, 1, pos)
+    return torch.softmax(logits, dim=1), pos
+
+
+def policy_pull(
+    P: sp.csr_matrix,
+    q: np.ndarray,
+    mu: np.ndarray,
+    actions: np.ndarray,
+    h_a: np.ndarray,
+    gamma: float,
+) -> tuple[np.ndarray, float]:
+    """NOPG-D's P̂ term γ μ̄ᵀP̂q̄: its gradient with respect to each π(s′ᵢ), (n, dA), in
+    closed form from one product with P̂, and its value.
+
+    Row i is a softmax over ℓᵢⱼ with ∂ℓᵢⱼ/∂π(s′ᵢ) = (aⱼ − π(s′ᵢ))/h², so
+    ∂(P̂q)ᵢ/∂π(s′ᵢ) = Σⱼ P̂ᵢⱼ (qⱼ − (P̂q)ᵢ)(aⱼ − π(s′ᵢ))/h² = Cov_{P̂ᵢ}(q, a)/h²
+    = ((P̂(q∘a))ᵢ − (P̂q)ᵢ(P̂a)ᵢ)/h²: one product of P̂ with [q, a, q∘a] instead of a pass
+    over the n·k entries per term. A covariance does not change when q and a are shifted
+    (rows sum to 1, or are 0 for terminal transitions), so both are centred first to keep
+    float32 from cancelling large values.
+    P: (n, n) P̂; q, mu: (n,); actions: (n, dA) the aⱼ; h_a: (dA,).
+    """
+    dA = actions.shape[1]
+    qc = (q - q.mean())[:, None]
+    ac = actions - actions.mean(axis=0)
+    X = np.concatenate([q[:, None], qc, ac, qc * ac], axis=1).astype(P.dtype)
+    PX = P @ X  # (n, 2 + 2 dA)
+    cov = PX[:, 2 + dA :] - PX[:, 1:2] * PX[:, 2 : 2 + dA]
+    return gamma * mu[:, None] * cov / (h_a * h_a), gamma * float(mu @ PX[:, 0])
+
+
 def sparse_rows(model: Model, act_next: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """P̂'s kept entries: values (n, k) — each non-terminal row's top k renormalised to sum
     to 1, terminal rows 0 — and their sample indices (n, k). act_next: (n, Z, dA).
     """
     if act_next.shape[1] == 1:
-        # NOPG-D: ε_j ∝ exp(logit_j), so the renormalised top k of a row's softmax is the
-        # softmax of its top k logits — one fused op instead of softmax, select, divide.
-        logits = model.next_nb.log_psi + log_gauss(act_next - model.nbr_actions_next, model.h_a)
-        if k < logits.shape[1]:
-            pos = top_positions(logits, k)
-            logits, cols = torch.gather(logits, 1, pos), torch.gather(model.next_nb.idx, 1, pos)
-        else:
-            cols = model.next_nb.idx
-        vals = torch.softmax(logits, dim=1)
+        vals, pos = deterministic_rows(model, act_next, k)
+        cols = torch.gather(model.next_nb.idx, 1, pos)
     else:
         vals, cols = top_k(transition_rows(model, act_next), model.next_nb.idx, k)
     # Terminal rows: multiplying by 0 (rather than zeroing the full rows first) also keeps
@@ -178,7 +237,18 @@ def evaluate(
     if with_rows:
         with torch.no_grad():
             rows = transition_rows(model, act_next)
-    vals, cols = sparse_rows(model, act_next, k)
+    deterministic = act_next.shape[1] == 1
+    if deterministic:
+        with torch.no_grad():
+            vals, pos = deterministic_rows(model, act_next, k)
+            cols = (
+                model.next_cols32
+                if k >= model.next_nb.k
+                else torch.gather(model.next_cols32, 1, pos)
+            )
+            vals.index_fill_(0, torch.nonzero(model.terminal).squeeze(1), 0.0)
+    else:
+        vals, cols = sparse_rows(model, act_next, k)
     eps0 = initial_weights(model, act_mu0)
     if not (torch.isfinite(vals).all() and torch.isfinite(eps0).all()):
         nan = torch.full((), float("nan"), dtype=vals.dtype, device=vals.device)
@@ -190,6 +260,17 @@ def evaluate(
     e0 = eps0.detach().cpu().numpy().astype(np.float64)
     q, mu = solve_bellman(P, model.gamma, r, e0, warm, precond=precond)
     qt = torch.as_tensor(q, dtype=vals.dtype, device=vals.device)
-    mut = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
-    surrogate = eps0 @ qt + model.gamma * (mut.unsqueeze(1) * vals * qt[cols]).sum()
+    if deterministic:
+        # NOPG-D's rows carry no graph. The P̂ term's value is γ μᵀP̂q; its gradient enters
+        # through the policy's actions, as a term whose value is 0 and whose gradient with
+        # respect to π(s′ᵢ) is policy_pull's.
+        pull, value = policy_pull(
+            P, q, mu, model.actions.cpu().numpy(), model.h_a.cpu().numpy(), model.gamma
+        )
+        pull_t = torch.as_tensor(pull, dtype=act_next.dtype, device=act_next.device)
+        tilt = (pull_t * act_next.squeeze(1)).sum()
+        surrogate = eps0 @ qt + value + (tilt - tilt.detach())
+    else:
+        mut = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
+        surrogate = eps0 @ qt + model.gamma * (mut.unsqueeze(1) * vals * qt[cols]).sum()
     return Evaluation(j_hat=float(e0 @ q), surrogate=surrogate, q=q, mu=mu, rows=rows)
