@@ -55,7 +55,7 @@ def measure(
     if threads:
         torch.set_num_threads(threads)
 
-    from nopg_cli.fit import FitConfig, kernel_dtype, prepare
+    from nopg_cli.fit import FitConfig, Updater, prepare
     from nopg_cli.nopg import objective
     from nopg_cli.nopg import solve as solve_mod
     from nopg_cli.nopg.sparse import choose_k
@@ -90,39 +90,19 @@ def measure(
 
     solve_mod._iterative = counted
     net = make_policy("d", demos.observations, prep.action_low, prep.action_high, seed)
-    dtype = kernel_dtype(cfg.precision, demos.n)
-    model = prep.model.to(None, dtype)  # as run_fit does
-    with torch.no_grad():
-        first = objective.evaluate(
-            model,
-            net.draws(prep.next_states, None),
-            net.draws(prep.mu0_states, None),
-            model.next_nb.k,
-            with_rows=True,
-        )
+    up = Updater(prep, net, cfg, demos.n)  # the fit loop's own state and steps
+    first = up.evaluate(up.model.next_nb.k, grad=False, rows=True)
     assert first.rows is not None
     k = choose_k(first.rows, cfg.kl_delta)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    warm = None
-    precond = objective.SkeletonILU()  # as in the fit loop
     update_ms, solver_ms = [], []
     for i in range(warmup + updates):
         if i == warmup:
             iterations.clear()
         solver_s[0] = 0.0
         t = time.perf_counter()
-        ev = objective.evaluate(
-            model,
-            net.draws(prep.next_states, None),
-            net.draws(prep.mu0_states, None),
-            k,
-            warm,
-            precond,
-        )
-        opt.zero_grad()
-        (-ev.surrogate).backward()
-        opt.step()
-        warm = (ev.q, ev.mu)
+        ev = up.evaluate(k)
+        up.backward(ev)
+        up.step(ev)
         if i >= warmup:
             update_ms.append(1e3 * (time.perf_counter() - t))
             solver_ms.append(1e3 * solver_s[0])
@@ -131,8 +111,8 @@ def measure(
     return {
         "n": demos.n,
         "k": k,
-        "candidates": model.next_nb.k,
-        "dtype": str(dtype).removeprefix("torch."),
+        "candidates": up.model.next_nb.k,
+        "dtype": str(up.dtype).removeprefix("torch."),
         "prepare_s": prepare_s,
         "update_ms": float(np.mean(update_ms)),
         "update_median_ms": float(np.median(update_ms)),

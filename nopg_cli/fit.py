@@ -17,8 +17,8 @@ from nopg_cli.demos import Demos
 from nopg_cli.errors import NopgError
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_actions
 from nopg_cli.nopg.neighbours import state_neighbours
-from nopg_cli.nopg.objective import Model, build_model, evaluate, row_bound
-from nopg_cli.nopg.solve import DIRECT_MAX_N, SkeletonILU
+from nopg_cli.nopg.objective import Evaluation, Model, build_model, evaluate, row_bound
+from nopg_cli.nopg.solve import DIRECT_MAX_N, SkeletonILU, WarmStarts
 from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k
 from nopg_cli.policy import PolicyFile, PolicyNet, make_policy
 from nopg_cli.tasks import Task
@@ -227,6 +227,57 @@ class Draws:
         )
 
 
+class Updater:
+    """The θ-dependent state of one fit: the policy on its device, Adam, the action draws
+    and what the Bellman solves carry from one update to the next (warm starts and the
+    preconditioner). ``run_fit`` and ``benchmarks/speed.py`` run the same updates."""
+
+    def __init__(self, prep: Prepared, net: PolicyNet, cfg: FitConfig, n: int) -> None:
+        # --device moves the θ-dependent tensor work (kernels, top-k, backward); the sparse
+        # solve always runs on the CPU with scipy.
+        self.device = torch.device(cfg.device)
+        self.dtype = kernel_dtype(cfg.precision, n)
+        self.model = prep.model.to(self.device, self.dtype)
+        self.net = net.to(self.device)
+        self.next_states = prep.next_states.to(self.device)
+        self.mu0_states = prep.mu0_states.to(self.device)
+        self.draws = Draws(cfg, n, len(prep.mu0_states), len(prep.action_low))
+        self.opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        self.precond = SkeletonILU()
+        self.warm = WarmStarts()
+
+    def evaluate(self, k: int, grad: bool = True, rows: bool = False) -> Evaluation:
+        eta_next, eta0 = (None if e is None else e.to(self.device) for e in self.draws())
+        with torch.set_grad_enabled(grad):
+            return evaluate(
+                self.model,
+                self.net.draws(self.next_states, eta_next),
+                self.net.draws(self.mu0_states, eta0),
+                k,
+                self.warm.guess(),
+                self.precond,
+                with_rows=rows,
+            )
+
+    def backward(self, ev: Evaluation) -> bool:
+        """Gradients of −Ĵ's surrogate into the policy; False if any is non-finite."""
+        self.opt.zero_grad()
+        if ev.surrogate.requires_grad:
+            (-ev.surrogate).backward()
+        return all(
+            p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.net.parameters()
+        )
+
+    def step(self, ev: Evaluation) -> None:
+        self.opt.step()
+        self.warm.push(ev.q, ev.mu)
+
+    def bound(self) -> dict[str, float]:
+        with torch.no_grad():
+            beta = row_bound(self.model, self.net.draws(self.next_states, None)).cpu().double()
+        return {"mean": float(beta.mean()), "median": float(beta.median())}
+
+
 def run_fit(
     demos: Demos, task: Task, cfg: FitConfig, *, progress: bool = True
 ) -> tuple[PolicyFile, FitState]:
@@ -235,42 +286,16 @@ def run_fit(
     prep = prepare(demos, task, cfg, rng)
     low, high = prep.action_low, prep.action_high
     net = make_policy(cfg.variant, demos.observations, low, high, cfg.seed)
-    draws = Draws(cfg, demos.n, len(prep.mu0_states), len(low))
-    # --device moves the θ-dependent tensor work (kernels, top-k, backward); the sparse solve
-    # always runs on the CPU with scipy.
-    device = torch.device(cfg.device)
-    dtype = kernel_dtype(cfg.precision, demos.n)
-    model = prep.model.to(device, dtype)
-    net.to(device)
-    next_states, mu0_states = prep.next_states.to(device), prep.mu0_states.to(device)
-
-    precond = SkeletonILU()
-
-    def evaluate_now(k: int, warm=None, grad: bool = True, rows: bool = False):
-        eta_next, eta0 = (None if e is None else e.to(device) for e in draws())
-        with torch.set_grad_enabled(grad):
-            return evaluate(
-                model,
-                net.draws(next_states, eta_next),
-                net.draws(mu0_states, eta0),
-                k,
-                warm,
-                precond,
-                with_rows=rows,
-            )
-
-    def bound_now() -> dict[str, float]:
-        with torch.no_grad():
-            beta = row_bound(model, net.draws(next_states, None)).cpu().double()
-        return {"mean": float(beta.mean()), "median": float(beta.median())}
-
-    bounds = {"initial": bound_now()}
-    first = evaluate_now(model.next_nb.k, grad=False, rows=cfg.k is None)
-    k = cfg.k or choose_k(first.rows, cfg.kl_delta)
-    k = min(k, model.next_nb.k)  # ≤ candidates
+    up = Updater(prep, net, cfg, demos.n)
+    bounds = {"initial": up.bound()}
+    first = up.evaluate(up.model.next_nb.k, grad=False, rows=cfg.k is None)
+    if cfg.k is None:
+        assert first.rows is not None  # asked for above
+        k = choose_k(first.rows, cfg.kl_delta)
+    else:
+        k = cfg.k
+    k = min(k, up.model.next_nb.k)  # ≤ candidates
     state = FitState(net=net)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    warm = None
     good = {kk: v.clone() for kk, v in net.state_dict().items()}
     # disable=None: a bar on a terminal, silence in logs and pipes (make demo, CI).
     bar = tqdm(
@@ -279,21 +304,15 @@ def run_fit(
     try:
         for it in bar:
             recheck = cfg.k is None and cfg.recheck_every and (it + 1) % cfg.recheck_every == 0
-            ev = evaluate_now(k, warm, rows=bool(recheck))
-            opt.zero_grad()
-            if ev.surrogate.requires_grad:
-                (-ev.surrogate).backward()
-            grads_ok = all(
-                p.grad is None or bool(torch.isfinite(p.grad).all()) for p in net.parameters()
-            )
+            ev = up.evaluate(k, rows=bool(recheck))
+            grads_ok = up.backward(ev)
             if not (math.isfinite(ev.j_hat) and grads_ok):
                 state.stop_reason = f"non-finite Ĵ or gradient at update {it}"
                 break
             good = {kk: v.clone() for kk, v in net.state_dict().items()}
             state.history.append({"update": it, "j_hat": ev.j_hat, "k": k})
             bar.set_postfix(J=f"{ev.j_hat:.4g}", k=k)
-            opt.step()
-            warm = (ev.q, ev.mu)
+            up.step(ev)
             if recheck and ev.rows is not None:
                 if float(mean_kl_per_k(ev.rows)[k - 1]) > cfg.kl_delta:
                     k = choose_k(ev.rows, cfg.kl_delta)
@@ -305,11 +324,11 @@ def run_fit(
     # evaluate to one; then fall back to the last parameters that evaluated finite.
     final = None
     if state.stop_reason is None or state.stop_reason == "interrupted":
-        final = evaluate_now(k, warm, grad=False)
+        final = up.evaluate(k, grad=False)
     if final is None or not math.isfinite(final.j_hat):
         net.load_state_dict(good)
-        final = evaluate_now(k, warm, grad=False)
-    bounds["final"] = bound_now()
+        final = up.evaluate(k, grad=False)
+    bounds["final"] = up.bound()
     net.to("cpu")
     meta = _metadata(demos, task, cfg, prep, k, state, final.j_hat, low, high)
     meta["truncation_bound"] = bounds
