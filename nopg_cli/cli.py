@@ -486,6 +486,8 @@ def fit(
         f"J_hat {m['j_hat']:.4g}, k {m['k']}, h_s {_fmt(m['h_s'])}, "
         f"h_a {_fmt(m['h_a'])} (widened x{_fmt(m['action_widening'])})"
     )
+    for line in m["warnings"]:
+        click.echo(f"warning: {', '.join(map(str, files))}: {line}", err=True)
     if state.stop_reason:
         click.echo(f"stopped early: {state.stop_reason}; saved the last good policy", err=True)
         if state.stop_reason != "interrupted":

@@ -111,6 +111,23 @@ def _per_dim(values: tuple[float, ...] | None, d: int, name: str) -> np.ndarray 
     return np.asarray(values, dtype=np.float64)
 
 
+def data_warnings(demos: Demos, gamma: float) -> list[str]:
+    """What makes these data unable to rank policies, in words (empty if nothing does).
+
+    With one reward value and no terminal transition, q = r/(1 − γ) for every sample, so
+    Ĵ is the same for every policy and its gradient is 0: the fit keeps its initial policy
+    (e.g. mountaincar demonstrations that never reach the flag).
+    """
+    r = demos.rewards
+    if demos.n and not demos.terminated.any() and np.ptp(r) == 0:
+        return [
+            f"every transition has reward {r[0]:.4g} and none ends an episode, so every "
+            f"policy has the same model return {r[0] / (1 - gamma):.4g}: nothing to learn "
+            "(add demonstrations that reach the goal or fail)"
+        ]
+    return []
+
+
 def policy_bounds(task: Task, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The policy's action range: the task's bounds narrowed to the demonstrated actions.
 
@@ -368,6 +385,7 @@ def _metadata(demos, task, cfg, prep, k, state, j_hat, low, high) -> dict[str, A
         "j_hat": j_hat,
         "history": state.history,
         "stop_reason": state.stop_reason,
+        "warnings": data_warnings(demos, prep.gamma),
         "config": asdict(cfg),
         "package_version": __version__,
         "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),

@@ -260,6 +260,27 @@ def test_float32_iterative_fit_tracks_float64_exact(tmp_path, monkeypatch):
     assert exact[0].metadata["k"] == fast[0].metadata["k"]
 
 
+def test_cli_fit_warns_when_data_cannot_rank_policies(tmp_path, cli):
+    """Random mountaincar driving that never reaches the flag: reward −1 everywhere and no
+    terminal state, so Ĵ is the same for every policy; fit says so and still saves."""
+    demo, out = tmp_path / "lost.npz", tmp_path / "lost.pt"
+    r = cli("record", "mountaincar", "--source", "random", "--samples", "200", "--out", demo)
+    assert r.exit_code == 0, r.output
+    assert not load_demos(demo).terminated.any()
+    r = cli("fit", demo, "--iterations", "2", "--out", out, "--quiet")
+    assert r.exit_code == 0, r.output
+    assert f"warning: {demo}: every transition has reward -1" in r.stderr
+    assert "nothing to learn" in r.stderr
+    assert load_policy(out).metadata["warnings"]
+    # Data that reach the flag can rank policies: no warning.
+    good, out2 = tmp_path / "mc.npz", tmp_path / "mc.pt"
+    cli("record", "mountaincar", "--source", "script", "--episodes", "2", "--out", good)
+    assert load_demos(good).terminated.any()
+    r = cli("fit", good, "--iterations", "2", "--out", out2, "--quiet")
+    assert r.exit_code == 0 and "warning" not in r.stderr
+    assert load_policy(out2).metadata["warnings"] == []
+
+
 def test_cli_fit_refuses_mixed_tasks(tmp_path, cli):
     a, b = tmp_path / "a.npz", tmp_path / "b.npz"
     assert (
