@@ -67,18 +67,15 @@ ALL_SIZES = (100, 300, 1000, 3000, 10_000)
 
 # The caps come from timing 1 and 51 updates of the larger cells on one thread (2 cores
 # shared with other jobs): seconds per update grow with n·k, and k* grows with n. They keep
-# each task's full run near 20 minutes for 3 seeds. Numbers are of the fit as of 2026-12.
+# each task's full run near 20 minutes for 3 seeds. NOPG-S numbers are of the fit as of
+# 2026-12; NOPG-D at n = 10⁴ now takes ≈1 min per fit on one thread.
 SWEEPS = {
     "pendulum": Sweep(
         task="pendulum",
-        sizes={"d": (100, 300, 1000, 3000), "s": (100, 300, 1000, 3000), "bc": ALL_SIZES},
+        sizes={"d": ALL_SIZES, "s": (100, 300, 1000, 3000), "bc": ALL_SIZES},
         skipped={
-            ("d", 10_000): "timed at ≈0.26 s/update after a ≈14 s set-up (1 and 51 updates), "
-            "≈2.5 min per fit and ≈7 min for 3 seeds (the same estimate for cart-pole's "
-            "n = 10⁴ came out ≈2× high); with NOPG-S at n = 3000 (≈0.38 s/update, the "
-            "thesis' better variant here) in, it would take the run well past ≈20 minutes",
             ("s", 10_000): "NOPG-S costs several times NOPG-D per update (15 policy draws "
-            "per state); ≈0.38 s/update already at n = 3000",
+            "per state, differentiated through its rows); ≈0.38 s/update already at n = 3000",
         },
         note="",
         metric="return",
