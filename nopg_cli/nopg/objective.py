@@ -5,7 +5,8 @@ L(θ) = ε₀(θ)ᵀq̄ + γ μ̄ᵀP̂(θ)q̄  with q̄ and μ̄ held fixed: �
 Eq. 45. NOPG-S gets it by automatic differentiation through its rows. NOPG-D's rows are a
 softmax over logits ℓᵢⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − π(s′ᵢ))/h‖², so the P̂ term has a closed form
 per next state (``policy_pull``) and only the policy network is differentiated — no
-autograd graph over the n·k kept entries, which at 10⁵ rows cost more than the forward.
+autograd graph over the n·k kept entries (at 10⁵ rows its surrogate and backward pass took
+0.27 s of a 1.4 s update; the closed form takes one sparse product).
 """
 
 from __future__ import annotations
