@@ -216,27 +216,30 @@ def test_deterministic_fast_path_equals_top_k_of_full_rows(k):
     assert torch.isfinite(g).all()
 
 
+@pytest.mark.parametrize("variant", ["d", "s"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("da", [1, 2])
-def test_deterministic_gradient_equals_autograd_through_rows(dtype, da):
-    """NOPG-D's closed-form P̂ gradient (policy_pull) = autograd of γ μ̄ᵀP̂(θ)q̄ through the
-    top-k rows, with terminal rows, k < K and actions far from 0."""
+def test_closed_form_gradient_equals_autograd_through_rows(variant, dtype, da):
+    """Both variants' closed-form P̂ gradients (policy_pull, stochastic_pull) = autograd of
+    γ μ̄ᵀP̂(θ)q̄ through the top-k rows, with terminal rows, k < K and actions far from 0."""
     S, A, R, S2, T, mu0 = tiny_data(n=40, da=da, seed=4)
     A = A + 30.0  # actions far from 0, as volts or torques are
     h_a = np.full(da, 0.5)
     model = setup_model(S, A, R, S2, T, mu0, np.array([0.7, 0.9]), h_a, 0.9, K=16)
     model = model.to(None, dtype)
-    net = make_policy("d", S, np.full(da, 29.0), np.full(da, 31.0), seed=1)
+    net = make_policy(variant, S, np.full(da, 29.0), np.full(da, 31.0), seed=1)
     params = list(net.parameters())
     next_s, mu0_s = torch.as_tensor(S2), torch.as_tensor(mu0)
+    gen = torch.Generator().manual_seed(0)
+    z = 1 if variant == "d" else 5
+    eta_next = torch.randn((40, z, da), generator=gen, dtype=F64) if variant == "s" else None
+    eta0 = torch.randn((3, z, da), generator=gen, dtype=F64) if variant == "s" else None
     k = 9
-    ev = evaluate(model, net.draws(next_s, None), net.draws(mu0_s, None), k)
+    ev = evaluate(model, net.draws(next_s, eta_next), net.draws(mu0_s, eta0), k)
     fast = torch.autograd.grad(ev.surrogate, params)
-    # Reference: the same surrogate with the rows in the graph (the NOPG-S code path).
-    act_next = net.draws(next_s, None).to(dtype)
-    vals, cols = sparse_rows(model, act_next, k)
-
-    eps0 = initial_weights(model, net.draws(mu0_s, None).to(dtype))
+    # Reference: the same surrogate with the rows in the autograd graph.
+    vals, cols = sparse_rows(model, net.draws(next_s, eta_next).to(dtype), k)
+    eps0 = initial_weights(model, net.draws(mu0_s, eta0).to(dtype))
     q, mu = (torch.as_tensor(x, dtype=dtype) for x in (ev.q, ev.mu))
     ref_value = eps0 @ q + model.gamma * (mu.unsqueeze(1) * vals * q[cols]).sum()
     ref = torch.autograd.grad(ref_value, params)

@@ -2,11 +2,12 @@
 
 Algorithm 1, lines 2–6. The gradient of Eq. 45 is that of the surrogate
 L(θ) = ε₀(θ)ᵀq̄ + γ μ̄ᵀP̂(θ)q̄  with q̄ and μ̄ held fixed: ∇L = (∂ε₀ᵀ)q + γ μᵀ(∂P̂)q, exactly
-Eq. 45. NOPG-S gets it by automatic differentiation through its rows. NOPG-D's rows are a
-softmax over logits ℓᵢⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − π(s′ᵢ))/h‖², so the P̂ term has a closed form
-per next state (``policy_pull``) and only the policy network is differentiated — no
-autograd graph over the n·k kept entries (at 10⁵ rows its surrogate and backward pass took
-0.27 s of a 1.4 s update; the closed form takes one sparse product).
+Eq. 45. Each row of P̂ is a softmax (NOPG-D) or a mean of softmaxes (NOPG-S, one per action
+draw) over logits ℓᵢⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − a)/h‖², so the P̂ term's gradient with respect
+to each action a has a closed form (``policy_pull``, ``stochastic_pull``) and only the
+policy network is differentiated — no autograd graph over the n·k kept entries (NOPG-D at
+10⁵ rows: its surrogate and backward pass took 0.27 s of a 1.4 s update; the closed form
+takes one sparse product. NOPG-S at 3000 rows: 0.31 → 0.12 s per update).
 """
 
 from __future__ import annotations
@@ -191,6 +192,53 @@ def policy_pull(
     return gamma * mu[:, None] * cov / (h_a * h_a), gamma * float(mu @ PX[:, 0])
 
 
+def draw_logits(model: Model, act_next: Tensor) -> Tensor:
+    """Row logits for Z action draws per next state, (n, Z, K); act_next: (n, Z, dA).
+
+    ℓᵢ_zⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − a_z)/h‖², a_z the z-th draw at s′ᵢ; the Gaussian's
+    normalising constant cancels in each draw's softmax. ``deterministic_logits`` is Z = 1.
+    """
+    logits = model.next_nb.log_psi.unsqueeze(1)
+    for d in range(act_next.shape[2]):
+        z = model.nbr_actions_next[:, :, d].unsqueeze(1) - act_next[:, :, d].unsqueeze(2)
+        logits = torch.addcmul(logits, z, z, value=-0.5 / float(model.h_a[d]) ** 2)
+    return logits
+
+
+def stochastic_pull(
+    model: Model,
+    draws: Tensor,
+    vals: Tensor,
+    pos: Tensor,
+    mass: Tensor,
+    act_next: Tensor,
+    qk: Tensor,
+    mu: Tensor,
+) -> Tensor:
+    """∂(γ μ̄ᵀP̂q̄)/∂a_z for NOPG-S, (n, Z, dA), in closed form.
+
+    Row i: ε_ij = (1/Z) Σ_z s_zj with s_z the softmax of draw z's logits over the K
+    candidates, kept set T (the top k of ε_i), P̂ᵢⱼ = εᵢⱼ / Eᵢ with Eᵢ = Σ_{j∈T} εᵢⱼ. Then
+    ∂(P̂q)ᵢ/∂a_z = (1/(Z Eᵢ)) Σ_{j∈T} s_zj (qⱼ − (P̂q)ᵢ)(aⱼ − ā_z)/h², ā_z = Σ_{l≤K} s_zl aₗ
+    (the softmax's own mean action), so no autograd graph over the n·Z·K weights is needed.
+    draws: (n, Z, K) the s_z; vals, pos: (n, k) P̂'s kept entries and their candidate
+    positions; mass: (n,) Eᵢ, 0 for terminal rows; act_next: (n, Z, dA); qk: (n, k) q at
+    the kept columns; mu: (n,).
+    """
+    n, Z, _ = draws.shape
+    dA = act_next.shape[2]
+    nbr = model.nbr_actions_next
+    s_kept = torch.gather(draws, 2, pos.unsqueeze(1).expand(-1, Z, -1))  # (n, Z, k)
+    pq = (vals * qk).sum(1, keepdim=True)
+    w = s_kept * (qk - pq).unsqueeze(1)  # (n, Z, k)
+    a_bar = torch.bmm(draws, nbr)  # (n, Z, dA)
+    a_kept = torch.gather(nbr, 1, pos.unsqueeze(-1).expand(-1, -1, dA))  # (n, k, dA)
+    g = torch.bmm(w, a_kept) - a_bar * w.sum(2, keepdim=True)  # Σ_j w (a_j − ā_z)
+    live = mass > 0
+    scale = torch.where(live, 1.0 / (Z * mass.clamp_min(torch.finfo(mass.dtype).tiny)), 0.0)
+    return model.gamma * (mu * scale)[:, None, None] * g / (model.h_a * model.h_a)
+
+
 def sparse_rows(model: Model, act_next: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """P̂'s kept entries: values (n, k) — each non-terminal row's top k renormalised to sum
     to 1, terminal rows 0 — and their sample indices (n, k). act_next: (n, Z, dA).
@@ -235,21 +283,27 @@ def evaluate(
     # The policy computes in float64; a float32 model takes its actions cast (differentiably).
     act_next, act_mu0 = act_next.to(model.dtype), act_mu0.to(model.dtype)
     rows = None
-    if with_rows:
+    if with_rows and act_next.shape[1] == 1:
         with torch.no_grad():
             rows = transition_rows(model, act_next)
     deterministic = act_next.shape[1] == 1
-    if deterministic:
-        with torch.no_grad():
+    terminal_rows = torch.nonzero(model.terminal).squeeze(1)
+    with torch.no_grad():  # both variants' P̂ terms get their gradients in closed form
+        if deterministic:
             vals, pos = deterministic_rows(model, act_next, k)
-            cols = (
-                model.next_cols32
-                if k >= model.next_nb.k
-                else torch.gather(model.next_cols32, 1, pos)
-            )
-            vals.index_fill_(0, torch.nonzero(model.terminal).squeeze(1), 0.0)
-    else:
-        vals, cols = sparse_rows(model, act_next, k)
+        else:
+            draws = torch.softmax(draw_logits(model, act_next), dim=2)  # (n, Z, K)
+            eps = draws.mean(1).index_fill_(0, terminal_rows, 0.0)  # transition_rows
+            if with_rows:
+                rows = eps
+            pos = top_positions(eps, k)
+            vals = torch.gather(eps, 1, pos)
+            mass = vals.sum(1)
+            vals = vals / mass.clamp_min(torch.finfo(vals.dtype).tiny).unsqueeze(1)
+        vals.index_fill_(0, terminal_rows, 0.0)
+        cols = (
+            model.next_cols32 if k >= model.next_nb.k else torch.gather(model.next_cols32, 1, pos)
+        )
     eps0 = initial_weights(model, act_mu0)
     if not (torch.isfinite(vals).all() and torch.isfinite(eps0).all()):
         nan = torch.full((), float("nan"), dtype=vals.dtype, device=vals.device)
@@ -273,5 +327,11 @@ def evaluate(
         surrogate = eps0 @ qt + value + (tilt - tilt.detach())
     else:
         mut = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
-        surrogate = eps0 @ qt + model.gamma * (mut.unsqueeze(1) * vals * qt[cols]).sum()
+        qk = qt[cols.long()]
+        surrogate = eps0 @ qt + model.gamma * float((mut.unsqueeze(1) * vals * qk).sum())
+        if act_next.requires_grad:
+            with torch.no_grad():
+                pull_s = stochastic_pull(model, draws, vals, pos, mass, act_next, qk, mut)
+            tilt = (pull_s * act_next).sum()
+            surrogate = surrogate + (tilt - tilt.detach())
     return Evaluation(j_hat=float(e0 @ q), surrogate=surrogate, q=q, mu=mu, rows=rows)
