@@ -67,16 +67,14 @@ ALL_SIZES = (100, 300, 1000, 3000, 10_000)
 
 # The caps come from timing 1 and 51 updates of the larger cells on one thread (2 cores
 # shared with other jobs): seconds per update grow with n·k, and k* grows with n. They keep
-# each task's full run near 20 minutes for 3 seeds. NOPG-S numbers are of the fit as of
-# 2026-12; NOPG-D at n = 10⁴ now takes ≈1 min per fit on one thread.
+# each task's full run near 20 minutes for 3 seeds. Numbers are of the fit as of 2026-12,
+# before both variants' gradients took their closed form (NOPG-D at n = 10⁴ now takes ≈1
+# min per fit on one thread, NOPG-S ≈2.6× less than before per update).
 SWEEPS = {
     "pendulum": Sweep(
         task="pendulum",
-        sizes={"d": ALL_SIZES, "s": (100, 300, 1000, 3000), "bc": ALL_SIZES},
-        skipped={
-            ("s", 10_000): "NOPG-S costs several times NOPG-D per update (15 policy draws "
-            "per state, differentiated through its rows); ≈0.38 s/update already at n = 3000",
-        },
+        sizes={"d": ALL_SIZES, "s": ALL_SIZES, "bc": ALL_SIZES},
+        skipped={},
         note="",
         metric="return",
         thesis=(
