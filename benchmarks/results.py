@@ -22,7 +22,8 @@ SECTIONS = (
     ("random_pendulum", "3. Pendulum, random behavioural data (Fig. 8)"),
     ("random_cartpole", "4. Cart-pole, random data (Fig. 9)"),
     ("mountaincar", "5. MountainCar, suboptimal demonstrations (Fig. 11, 13)"),
-    ("speed", "6. Speed and scale"),
+    ("speed", "6. Speed and scale (NOPG-D)"),
+    ("speed_s", "7. Speed and scale (NOPG-S)"),
 )
 
 

@@ -1,4 +1,4 @@
-"""Per-update time and peak memory of NOPG-D against the number of samples n (3-D states).
+"""Per-update time and peak memory of NOPG against the number of samples n (3-D states).
 
 Data: n transitions of the thesis' random pendulum behaviour policy (``record random``).
 Each n runs in a fresh subprocess, so its peak resident set size (``ru_maxrss``) is its own.
@@ -10,6 +10,7 @@ updates after 2 warm-up ones, so it carries its share of the preconditioner rebu
 part of an update (mean), "iterations" BiCGSTAB's per system (mean).
 
     python -m benchmarks.speed [--quick] [--threads T] [--out benchmarks/results/speed.md]
+    python -m benchmarks.speed --variant s --sizes 1000 3000 10000 --out .../speed_s.md
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def peak_rss_mb() -> float:
 
 
 def measure(
-    n: int, updates: int, threads: int | None, warmup: int = 2, seed: int = 0
+    n: int, updates: int, threads: int | None, variant: str = "d", warmup: int = 2, seed: int = 0
 ) -> dict[str, Any]:
     """Time ``prepare`` and ``updates`` fit-loop updates on n random pendulum transitions."""
     import numpy as np
@@ -65,7 +66,7 @@ def measure(
     task = get_task("pendulum")
     demos = record(task, "random", seed, samples=n)
     base_rss = peak_rss_mb()
-    cfg = FitConfig(seed=seed)
+    cfg = FitConfig(seed=seed, variant=variant)
     t0 = time.perf_counter()
     prep = prepare(demos, task, cfg, np.random.default_rng(seed))
     prepare_s = time.perf_counter() - t0
@@ -89,7 +90,7 @@ def measure(
         return x, count
 
     solve_mod._iterative = counted
-    net = make_policy("d", demos.observations, prep.action_low, prep.action_high, seed)
+    net = make_policy(variant, demos.observations, prep.action_low, prep.action_high, seed)
     up = Updater(prep, net, cfg, demos.n)  # the fit loop's own state and steps
     first = up.evaluate(up.model.next_nb.k, grad=False, rows=True)
     assert first.rows is not None
@@ -124,7 +125,7 @@ def measure(
     }
 
 
-def plot(measured: list[dict[str, Any]], path: Path) -> None:
+def plot(measured: list[dict[str, Any]], path: Path, label: str) -> None:
     """Mean update time and peak memory against n (log-log), the issue's targets dotted."""
     n = [r["n"] for r in measured]
     fig = figure((9, 3.6))
@@ -142,15 +143,15 @@ def plot(measured: list[dict[str, Any]], path: Path) -> None:
     ax2.legend(fontsize=8)
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3, which="both")
-    fig.suptitle("NOPG-D on random pendulum data (3-D states)")
+    fig.suptitle(f"{label} on random pendulum data (3-D states)")
     fig.savefig(path)
 
 
-def run_child(n: int, updates: int, threads: int | None) -> dict[str, Any]:
+def run_child(n: int, updates: int, threads: int | None, variant: str) -> dict[str, Any]:
     """``measure(n)`` in a fresh interpreter, so that ``ru_maxrss`` is that n's alone."""
     root = Path(__file__).resolve().parents[1]
     cmd = [sys.executable, "-m", "benchmarks.speed", "--child", str(n), "--updates", str(updates)]
-    cmd += ["--threads", str(threads)] if threads else []
+    cmd += ["--variant", variant] + (["--threads", str(threads)] if threads else [])
     out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"n={n} failed:\n{out.stderr[-2000:]}")
@@ -163,34 +164,37 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, default=RESULTS / "speed.md")
     p.add_argument("--updates", type=int, default=None, help="timed updates per n")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--variant", choices=("d", "s"), default="d", help="NOPG-D (default) or -S")
+    p.add_argument("--sizes", type=int, nargs="+", default=None, help="replace the n's")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     updates = args.updates or (10 if args.quick else 30)
     if args.child is not None:
-        print(json.dumps(measure(args.child, updates, args.threads)))
+        print(json.dumps(measure(args.child, updates, args.threads, args.variant)))
         return
 
+    label = f"NOPG-{args.variant.upper()}"
     rows, measured = [], []
-    for n in QUICK_N if args.quick else FULL_N:
-        r = run_child(n, updates, args.threads)
+    for n in args.sizes or (QUICK_N if args.quick else FULL_N):
+        r = run_child(n, updates, args.threads, args.variant)
         print(f"n={n}: {r}", file=sys.stderr)
         measured.append(r)
         rows.append([fmt.format(r[key]) for _, key, fmt in COLUMNS])
     png = args.out.with_suffix(".png")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    plot(measured, png)
+    plot(measured, png, label)
     header = [name for name, _, _ in COLUMNS]
     body = (
-        f"NOPG-D on random pendulum data (3-D states), {r['threads']} torch thread(s), "
+        f"{label} on random pendulum data (3-D states), {r['threads']} torch thread(s), "
         f"{r['candidates']} candidates, k = k* (kl_delta 0.01) at the initial policy; "
         f"mean (and median) of {updates} updates after 2 warm-up ones, so that the mean "
         "carries the preconditioner rebuilds (every 10 updates) like a whole fit; one fresh "
         "process per n (its peak RSS includes the interpreter, torch and the recorded "
-        "data). The issue's targets: 50 ms at n = 10⁴, 1 s at 10⁵ with ≤ 4 GB.\n\n"
+        "data). The issue's targets (NOPG-D): 50 ms at n = 10⁴, 1 s at 10⁵ with ≤ 4 GB.\n\n"
         + table(header, rows)
         + f"\n\n![update time and memory against n]({png.name})\n"
     )
-    write_report(args.out, "NOPG-D update time and memory", body, threads=r["threads"])
+    write_report(args.out, f"{label} update time and memory", body, threads=r["threads"])
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ QUICK = [
     ("benchmarks.random_data", ["--task", "cartpole"]),
     ("benchmarks.mountaincar", []),
     ("benchmarks.speed", []),
+    ("benchmarks.speed", ["--variant", "s", "--sizes", "1000"]),
 ]
 
 
