@@ -242,6 +242,9 @@ def stochastic_pull(
 def sparse_rows(model: Model, act_next: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """P̂'s kept entries: values (n, k) — each non-terminal row's top k renormalised to sum
     to 1, terminal rows 0 — and their sample indices (n, k). act_next: (n, Z, dA).
+
+    The thesis' rows with their autograd graph. ``evaluate`` builds the same rows without
+    one and takes their gradient in closed form; the tests check it against this.
     """
     if act_next.shape[1] == 1:
         vals, pos = deterministic_rows(model, act_next, k)
