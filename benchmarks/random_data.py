@@ -90,12 +90,8 @@ SWEEPS = {
     ),
     "cartpole": Sweep(
         task="cartpole",
-        sizes={"d": ALL_SIZES, "s": (100, 300, 1000, 3000), "bc": ALL_SIZES},
-        skipped={
-            ("s", 10_000): "NOPG-D takes ≈1.5 min per fit at n = 10⁴ and NOPG-S 2–4× NOPG-D "
-            "at the same n (15 policy draws per state): ≈3–6 min per fit, 10–18 min for 3 "
-            "seeds, on top of a ≈15-minute run",
-        },
+        sizes={"d": ALL_SIZES, "s": ALL_SIZES, "bc": ALL_SIZES},
+        skipped={},
         metric="steps balanced (of 10⁴)",
         thesis=(
             "Thesis §5.3 / Fig. 9 (10 runs, 95% CI; values only in the figure): 'TRPO and "
