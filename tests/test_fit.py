@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -329,3 +330,24 @@ def test_policy_file_missing_model_is_refused(tmp_path):
     torch.save(blob, tmp_path / "noq.pt")
     with pytest.raises(NopgError, match="missing model.q"):
         load_policy(tmp_path / "noq.pt")
+
+
+@pytest.mark.parametrize(
+    ("env", "expected"),
+    [({}, "10000"), ({"GOMP_SPINCOUNT": "5"}, "5"), ({"OMP_WAIT_POLICY": "ACTIVE"}, None)],
+)
+def test_package_shortens_openmp_spinning_unless_the_user_chose(env, expected):
+    """Importing nopg_cli (before torch) caps libgomp's busy-wait, and keeps a user's choice."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = "import os, nopg_cli; print(os.environ.get('GOMP_SPINCOUNT'))"
+    drop = ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY")
+    base = {k: v for k, v in os.environ.items() if k not in drop}
+    base["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
+    out = subprocess.run(
+        [sys.executable, "-c", code], env={**base, **env}, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == str(expected)

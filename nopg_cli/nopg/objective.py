@@ -308,7 +308,9 @@ def evaluate(
             model.next_cols32 if k >= model.next_nb.k else torch.gather(model.next_cols32, 1, pos)
         )
     eps0 = initial_weights(model, act_mu0)
-    if not (torch.isfinite(vals).all() and torch.isfinite(eps0).all()):
+    # A sum is NaN or ±inf iff some term is (rows sum to ≤ 1, so no overflow): one reduction
+    # instead of an (n, k) boolean mask.
+    if not (bool(torch.isfinite(vals.sum())) and bool(torch.isfinite(eps0.sum()))):
         nan = torch.full((), float("nan"), dtype=vals.dtype, device=vals.device)
         return Evaluation(
             float("nan"), nan, np.full(model.n, np.nan), np.full(model.n, np.nan), rows

@@ -23,9 +23,10 @@ def top_positions(scores: Tensor, k: int) -> Tensor:
         return torch.topk(scores.detach(), k, dim=1, sorted=False).indices
 
     def top(rows: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(np.argpartition(rows, K - k, axis=1)[:, K - k :])
+        return np.argpartition(rows, K - k, axis=1)[:, K - k :]
 
-    return torch.from_numpy(by_halves(top, scores.detach().numpy())).to(torch.int64)
+    pos = by_halves(top, scores.detach().numpy())  # stacking the halves makes it contiguous
+    return torch.from_numpy(np.ascontiguousarray(pos)).to(torch.int64)
 
 
 def top_k(eps: Tensor, idx: Tensor, k: int) -> tuple[Tensor, Tensor]:
