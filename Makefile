@@ -44,7 +44,7 @@ demo: install
 BENCHES := lqr_gradient pendulum_grid random_data mountaincar speed
 bench: install
 	for b in $(BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b || exit 1; done
-	$(PY) -m benchmarks.speed --variant s --sizes 1000 3000 10000 30000 \
+	$(PY) -m benchmarks.speed --variant s --sizes 1000 3000 10000 30000 100000 \
 		--out benchmarks/results/speed_s.md
 	$(PY) -m benchmarks.results
 
