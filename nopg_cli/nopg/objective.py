@@ -281,15 +281,15 @@ def evaluate(
     act_next: (n, Z, dA) at the next states; act_mu0: (N0, Z, dA) at the μ₀ draws; k: kept
     entries per row; warm: previous (q, μ) to start an iterative solver from; precond: a
     preconditioner cache kept across the updates of one fit; with_rows: also return the
-    full (n, K) rows (an extra pass, needed only when k* is (re)checked).
+    full (n, K) rows, needed only when k* is (re)checked (NOPG-D: an extra pass).
     """
     # The policy computes in float64; a float32 model takes its actions cast (differentiably).
     act_next, act_mu0 = act_next.to(model.dtype), act_mu0.to(model.dtype)
+    deterministic = act_next.shape[1] == 1
     rows = None
-    if with_rows and act_next.shape[1] == 1:
+    if with_rows and deterministic:
         with torch.no_grad():
             rows = transition_rows(model, act_next)
-    deterministic = act_next.shape[1] == 1
     terminal_rows = torch.nonzero(model.terminal).squeeze(1)
     with torch.no_grad():  # both variants' P̂ terms get their gradients in closed form
         if deterministic:
