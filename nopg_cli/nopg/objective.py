@@ -22,7 +22,7 @@ from torch import Tensor
 from nopg_cli.nopg.kernels import epsilon, log_gauss
 from nopg_cli.nopg.neighbours import Neighbours, truncation_bound
 from nopg_cli.nopg.solve import SkeletonILU, solve_bellman, transition_matrix
-from nopg_cli.nopg.sparse import top_k, top_positions
+from nopg_cli.nopg.sparse import renormalised_top, top_k, top_positions
 
 
 @dataclass(frozen=True)
@@ -137,17 +137,26 @@ def initial_weights(model: Model, act_mu0: Tensor) -> Tensor:
     return out.index_add(0, model.mu0_nb.idx.reshape(-1), eps.reshape(-1)) / eps.shape[0]
 
 
+def draw_logits(model: Model, act_next: Tensor) -> Tensor:
+    """Row logits for Z action draws per next state, (n, Z, K); act_next: (n, Z, dA).
+
+    ℓᵢ_zⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − a_z)/h‖², a_z the z-th draw at s′ᵢ; the Gaussian's
+    normalising constant cancels in each draw's softmax. One fused multiply-add per action
+    dimension.
+    """
+    logits = model.next_nb.log_psi.unsqueeze(1)
+    for d in range(act_next.shape[2]):
+        z = model.nbr_actions_next[:, :, d].unsqueeze(1) - act_next[:, :, d].unsqueeze(2)
+        logits = torch.addcmul(logits, z, z, value=-0.5 / float(model.h_a[d]) ** 2)
+    return logits
+
+
 def deterministic_logits(model: Model, act_next: Tensor) -> Tensor:
     """NOPG-D's row logits ℓᵢⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − π(s′ᵢ))/h‖² over the K candidates,
     (n, K); act_next: (n, 1, dA). P̂ᵢ is their softmax: the Gaussian's normalising constant
-    is the same for every j and cancels. One fused multiply-add per action dimension.
+    is the same for every j and cancels (``draw_logits`` with Z = 1).
     """
-    act = act_next[:, 0, :]
-    logits = model.next_nb.log_psi
-    for d in range(act.shape[1]):
-        z = model.nbr_actions_next[:, :, d] - act[:, d : d + 1]
-        logits = torch.addcmul(logits, z, z, value=-0.5 / float(model.h_a[d]) ** 2)
-    return logits
+    return draw_logits(model, act_next).squeeze(1)
 
 
 def deterministic_rows(model: Model, act_next: Tensor, k: int) -> tuple[Tensor, Tensor]:
@@ -190,19 +199,6 @@ def policy_pull(
     PX = P @ X  # (n, 2 + 2 dA)
     cov = PX[:, 2 + dA :] - PX[:, 1:2] * PX[:, 2 : 2 + dA]
     return gamma * mu[:, None] * cov / (h_a * h_a), gamma * float(mu @ PX[:, 0])
-
-
-def draw_logits(model: Model, act_next: Tensor) -> Tensor:
-    """Row logits for Z action draws per next state, (n, Z, K); act_next: (n, Z, dA).
-
-    ℓᵢ_zⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − a_z)/h‖², a_z the z-th draw at s′ᵢ; the Gaussian's
-    normalising constant cancels in each draw's softmax. ``deterministic_logits`` is Z = 1.
-    """
-    logits = model.next_nb.log_psi.unsqueeze(1)
-    for d in range(act_next.shape[2]):
-        z = model.nbr_actions_next[:, :, d].unsqueeze(1) - act_next[:, :, d].unsqueeze(2)
-        logits = torch.addcmul(logits, z, z, value=-0.5 / float(model.h_a[d]) ** 2)
-    return logits
 
 
 def stochastic_pull(
@@ -299,10 +295,7 @@ def evaluate(
             eps = draws.mean(1).index_fill_(0, terminal_rows, 0.0)  # transition_rows
             if with_rows:
                 rows = eps
-            pos = top_positions(eps, k)
-            vals = torch.gather(eps, 1, pos)
-            mass = vals.sum(1)
-            vals = vals / mass.clamp_min(torch.finfo(vals.dtype).tiny).unsqueeze(1)
+            vals, pos, mass = renormalised_top(eps, k)
         vals.index_fill_(0, terminal_rows, 0.0)
         cols = (
             model.next_cols32 if k >= model.next_nb.k else torch.gather(model.next_cols32, 1, pos)

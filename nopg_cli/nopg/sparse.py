@@ -29,15 +29,25 @@ def top_positions(scores: Tensor, k: int) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(pos)).to(torch.int64)
 
 
+def renormalised_top(eps: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Each row's ``k`` largest weights renormalised to sum to 1: values (m, k), their
+    positions (m, k) and the mass they kept before renormalising (m,); eps: (m, K).
+
+    A row of zeros stays zero. Differentiable in ``eps`` (the selection itself is not).
+    """
+    pos = top_positions(eps, min(k, eps.shape[1]))
+    kept = torch.gather(eps, 1, pos)
+    mass = kept.sum(dim=1)
+    return kept / mass.clamp_min(torch.finfo(kept.dtype).tiny).unsqueeze(1), pos, mass
+
+
 def top_k(eps: Tensor, idx: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """Keep the ``k`` largest weights of each row and renormalise them to sum to 1.
 
     eps: (m, K) row weights; idx: (m, K) their sample indices. Returns values (m, k) and
     column indices (m, k). Differentiable in ``eps`` (the selection itself is not).
     """
-    pos = top_positions(eps, min(k, eps.shape[1]))
-    vals = torch.gather(eps, 1, pos)
-    vals = vals / vals.sum(dim=1, keepdim=True).clamp_min(torch.finfo(vals.dtype).tiny)
+    vals, pos, _ = renormalised_top(eps, k)
     return vals, torch.gather(idx, 1, pos)
 
 
