@@ -45,3 +45,17 @@ def epsilon(log_psi: Tensor, nbr_actions: Tensor, actions: Tensor, h_a: Tensor) 
     Shapes as ``log_epsilon``; returns (m, K) rows summing to 1.
     """
     return log_epsilon(log_psi, nbr_actions, actions, h_a).exp().mean(dim=1)
+
+
+def action_logits(log_psi: Tensor, nbr_actions: Tensor, act: Tensor, h: Tensor) -> Tensor:
+    """ℓ_zj = log ψⱼ(s) − ½‖(aⱼ − a_z)/h‖² for Z action draws per query, (m, Z, K).
+
+    log_psi: (m, K); nbr_actions: (m, K, dA) the candidates' aⱼ; act: (m, Z, dA); h: (dA,).
+    The Gaussian's normalising constant is left out: it is the same for every j. One fused
+    multiply-add per action dimension.
+    """
+    logits = log_psi.unsqueeze(1)
+    for d in range(act.shape[2]):
+        z = nbr_actions[:, :, d].unsqueeze(1) - act[:, :, d].unsqueeze(2)
+        logits = torch.addcmul(logits, z, z, value=-0.5 / float(h[d]) ** 2)
+    return logits

@@ -19,10 +19,18 @@ import scipy.sparse as sp
 import torch
 from torch import Tensor
 
-from nopg_cli.nopg.kernels import epsilon, log_gauss
+from nopg_cli.nopg.kernels import action_logits, epsilon, log_epsilon, log_gauss
 from nopg_cli.nopg.neighbours import Neighbours, truncation_bound
 from nopg_cli.nopg.solve import SkeletonILU, solve_bellman, transition_matrix
 from nopg_cli.nopg.sparse import renormalised_top, top_k, top_positions
+from nopg_cli.nopg.support import (
+    Support,
+    conditional,
+    leak,
+    log_density,
+    log_density_grad,
+    unsupported,
+)
 
 
 @dataclass(frozen=True)
@@ -44,6 +52,11 @@ class Model:
     next_cols32: Tensor
     h_a: Tensor
     gamma: float
+    support: Support | None = None  # the pessimistic leak (``support``); None: Eq. 34
+
+    @property
+    def pessimistic(self) -> bool:
+        return self.support is not None and self.support.beta > 0
 
     @property
     def n(self) -> int:
@@ -79,6 +92,7 @@ class Model:
             next_cols32=self.next_cols32.to(device),
             h_a=f(self.h_a),
             gamma=self.gamma,
+            support=None if self.support is None else self.support.to(device, dtype),
         )
 
     @property
@@ -94,6 +108,7 @@ def build_model(
     mu0_nb: Neighbours,
     h_a: Tensor,
     gamma: float,
+    support: Support | None = None,
 ) -> Model:
     """actions: (n, dA) the a_j; neighbourhoods of the n next states and of N0 μ₀ draws."""
     return Model(
@@ -107,6 +122,7 @@ def build_model(
         next_cols32=next_nb.idx.to(torch.int32),
         h_a=h_a,
         gamma=gamma,
+        support=support,
     )
 
 
@@ -132,23 +148,45 @@ def row_bound(model: Model, act_next: Tensor) -> Tensor:
 
 def initial_weights(model: Model, act_mu0: Tensor) -> Tensor:
     """ε₀ (n,) = mean over the μ₀ draws of ε(s_z) (Eq. 47). act_mu0: (N0, Z, dA)."""
-    eps = epsilon(model.mu0_nb.log_psi, model.nbr_actions_mu0, act_mu0, model.h_a)
+    return initial_terms(model, act_mu0)[0]
+
+
+def initial_terms(model: Model, act_mu0: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+    """ε₀′ (n,), the start's halt term c₀ (scalar), so that Ĵ = ε₀′ᵀq + c₀, and the mean
+    support measure u of the start's decisions (scalar; None without a support measure).
+
+    Eq. 47's ε₀ = mean over the μ₀ draws of ε(s_z); a pessimistic model first moves λ_z
+    of each draw's weight to the absorbing state: ε₀′ = mean (1 − λ_z) ε(s_z), c₀ =
+    V_halt · mean λ_z. Differentiable in act_mu0 (N0, Z, dA): N0·Z rows are few.
+    """
+    log_eps = log_epsilon(model.mu0_nb.log_psi, model.nbr_actions_mu0, act_mu0, model.h_a)
+    w = log_eps.exp()  # (N0, Z, K)
+    halt = torch.zeros((), dtype=w.dtype, device=w.device)
+    u0 = None
+    if model.support is not None:
+        sup = model.support
+        log_psi = model.mu0_nb.log_psi
+        log_d = conditional(log_density(log_psi, model.nbr_actions_mu0, act_mu0, sup.h), log_psi)
+        sup = sup.at_start()
+        u = unsupported(sup, log_d)  # (N0, Z)
+        u0 = u.detach().mean()
+        if model.pessimistic:
+            lam = sup.beta * u
+            w = w * (1.0 - lam).unsqueeze(2)
+            halt = sup.halt_value * lam.mean()
+    eps = w.mean(dim=1)
     out = torch.zeros(model.n, dtype=eps.dtype, device=eps.device)
-    return out.index_add(0, model.mu0_nb.idx.reshape(-1), eps.reshape(-1)) / eps.shape[0]
+    eps0 = out.index_add(0, model.mu0_nb.idx.reshape(-1), eps.reshape(-1)) / eps.shape[0]
+    return eps0, halt, u0
 
 
 def draw_logits(model: Model, act_next: Tensor) -> Tensor:
     """Row logits for Z action draws per next state, (n, Z, K); act_next: (n, Z, dA).
 
     ℓᵢ_zⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − a_z)/h‖², a_z the z-th draw at s′ᵢ; the Gaussian's
-    normalising constant cancels in each draw's softmax. One fused multiply-add per action
-    dimension.
+    normalising constant cancels in each draw's softmax (``kernels.action_logits``).
     """
-    logits = model.next_nb.log_psi.unsqueeze(1)
-    for d in range(act_next.shape[2]):
-        z = model.nbr_actions_next[:, :, d].unsqueeze(1) - act_next[:, :, d].unsqueeze(2)
-        logits = torch.addcmul(logits, z, z, value=-0.5 / float(model.h_a[d]) ** 2)
-    return logits
+    return action_logits(model.next_nb.log_psi, model.nbr_actions_next, act_next, model.h_a)
 
 
 def deterministic_logits(model: Model, act_next: Tensor) -> Tensor:
@@ -180,9 +218,9 @@ def policy_pull(
     actions: np.ndarray,
     h_a: np.ndarray,
     gamma: float,
-) -> tuple[np.ndarray, float]:
+) -> tuple[np.ndarray, float, np.ndarray]:
     """NOPG-D's P̂ term γ μ̄ᵀP̂q̄: its gradient with respect to each π(s′ᵢ), (n, dA), in
-    closed form from one product with P̂, and its value.
+    closed form from one product with P̂, its value and P̂q (n,).
 
     Row i is a softmax over ℓᵢⱼ with ∂ℓᵢⱼ/∂π(s′ᵢ) = (aⱼ − π(s′ᵢ))/h², so
     ∂(P̂q)ᵢ/∂π(s′ᵢ) = Σⱼ P̂ᵢⱼ (qⱼ − (P̂q)ᵢ)(aⱼ − π(s′ᵢ))/h² = Cov_{P̂ᵢ}(q, a)/h²
@@ -198,7 +236,8 @@ def policy_pull(
     X = np.concatenate([q[:, None], qc, ac, qc * ac], axis=1).astype(P.dtype)
     PX = P @ X  # (n, 2 + 2 dA)
     cov = PX[:, 2 + dA :] - PX[:, 1:2] * PX[:, 2 : 2 + dA]
-    return gamma * mu[:, None] * cov / (h_a * h_a), gamma * float(mu @ PX[:, 0])
+    pq = PX[:, 0].astype(np.float64)
+    return gamma * mu[:, None] * cov / (h_a * h_a), gamma * float(mu @ pq), pq
 
 
 def stochastic_pull(
@@ -254,13 +293,53 @@ def sparse_rows(model: Model, act_next: Tensor, k: int) -> tuple[Tensor, Tensor]
 
 @dataclass(frozen=True)
 class Evaluation:
-    """Ĵ = ε₀ᵀq, the surrogate whose gradient is Eq. 45, and the solved q, μ (n,)."""
+    """Ĵ = ε₀′ᵀq + c₀, the surrogate whose gradient is Eq. 45, and the solved q, μ (n,).
+
+    ``off_data``: ``off_data_share`` of the policy's predicted decisions; None unless asked
+    for or the model is pessimistic.
+    """
 
     j_hat: float
     surrogate: Tensor
     q: np.ndarray
     mu: np.ndarray
     rows: Tensor | None  # (n, K) un-truncated rows for k* checks, when asked for
+    off_data: float | None = None
+
+
+def off_data_share(u0: float, mu: np.ndarray, u: np.ndarray, gamma: float) -> float:
+    """The share of the model's discounted decisions taken where the data do not support
+    them: (ū₀ + γ Σᵢ μᵢuᵢ) / (1 + γ Σᵢ μᵢ), the start's decisions weighing 1 and the one at
+    each s′ᵢ weighing γμᵢ. u0: the start's mean u; mu (n,) μ, 0 at terminal rows; u (n,)
+    the support measure at (s′ᵢ, π(s′ᵢ)). Mass the model sent to the absorbing state makes
+    no further decisions.
+    """
+    return (u0 + gamma * float(mu @ u)) / (1.0 + gamma * float(mu.sum()))
+
+
+@dataclass(frozen=True)
+class Leak:
+    """λ per row (n,), its gradient per action draw (n, Z, dA) and u per row (n,); all 0 at
+    terminal rows. For NOPG-S, λᵢ = mean over the draws, so ∂λᵢ/∂a_z = ∂λ_z/∂a_z / Z."""
+
+    lam: Tensor
+    grad: Tensor
+    u: Tensor
+
+
+def row_leak(model: Model, act_next: Tensor) -> Leak:
+    """The support measure at every (s′ᵢ, a_z) and the rows' leak (``support``), no graph."""
+    sup = model.support
+    assert sup is not None
+    log_d, g = log_density_grad(model.next_nb.log_psi, model.nbr_actions_next, act_next, sup.h)
+    lam, dlam = leak(sup, log_d, g)
+    live = (~model.terminal).to(lam.dtype)
+    z = act_next.shape[1]
+    return Leak(
+        lam=lam.mean(1) * live,
+        grad=dlam * (live / z)[:, None, None],
+        u=unsupported(sup, log_d).mean(1) * live,
+    )
 
 
 def evaluate(
@@ -271,13 +350,19 @@ def evaluate(
     warm: tuple[np.ndarray, np.ndarray] | None = None,
     precond: SkeletonILU | None = None,
     with_rows: bool = False,
+    with_support: bool = False,
 ) -> Evaluation:
     """Algorithm 1 lines 2–6 for the current policy's action draws.
 
     act_next: (n, Z, dA) at the next states; act_mu0: (N0, Z, dA) at the μ₀ draws; k: kept
     entries per row; warm: previous (q, μ) to start an iterative solver from; precond: a
     preconditioner cache kept across the updates of one fit; with_rows: also return the
-    full (n, K) rows, needed only when k* is (re)checked (NOPG-D: an extra pass).
+    full (n, K) rows, needed only when k* is (re)checked (NOPG-D: an extra pass);
+    with_support: also return ``off_data`` when the model is not pessimistic.
+
+    A pessimistic model (``model.support.beta`` > 0) solves with P̂′ = diag(1 − λ)P̂ and
+    r′ = r + γλV_halt, and its surrogate adds, per row, −γμᵢ((P̂q)ᵢ − V_halt) ∂λᵢ/∂a to
+    the P̂ term's pull, which it scales by (1 − λᵢ).
     """
     # The policy computes in float64; a float32 model takes its actions cast (differentiably).
     act_next, act_mu0 = act_next.to(model.dtype), act_mu0.to(model.dtype)
@@ -300,7 +385,12 @@ def evaluate(
         cols = (
             model.next_cols32 if k >= model.next_nb.k else torch.gather(model.next_cols32, 1, pos)
         )
-    eps0 = initial_weights(model, act_mu0)
+        lk = (
+            row_leak(model, act_next)
+            if model.support is not None and (model.pessimistic or with_support)
+            else None
+        )
+    eps0, halt0, u0 = initial_terms(model, act_mu0)
     # A sum is NaN or ±inf iff some term is (rows sum to ≤ 1, so no overflow): one reduction
     # instead of an (n, k) boolean mask.
     if not (bool(torch.isfinite(vals.sum())) and bool(torch.isfinite(eps0.sum()))):
@@ -308,28 +398,64 @@ def evaluate(
         return Evaluation(
             float("nan"), nan, np.full(model.n, np.nan), np.full(model.n, np.nan), rows
         )
-    P = transition_matrix(vals.detach().cpu().numpy(), cols.cpu().numpy(), model.n)
+    vals_np, cols_np = vals.detach().cpu().numpy(), cols.cpu().numpy()
+    P = transition_matrix(vals_np, cols_np, model.n)
     r = model.rewards.detach().cpu().numpy().astype(np.float64)
     e0 = eps0.detach().cpu().numpy().astype(np.float64)
-    q, mu = solve_bellman(P, model.gamma, r, e0, warm, precond=precond)
+    P_solve, keep = P, None
+    if model.pessimistic:
+        assert lk is not None and model.support is not None
+        lam = lk.lam.cpu().numpy().astype(np.float64)
+        keep = 1.0 - lam
+        # P̂′ shares P̂'s columns and row pointers: only the values are scaled.
+        P_solve = transition_matrix(vals_np * keep[:, None].astype(vals_np.dtype), cols_np, model.n)
+        r = r + model.gamma * model.support.halt_value * lam
+    q, mu = solve_bellman(P_solve, model.gamma, r, e0, warm, precond=precond)
     qt = torch.as_tensor(q, dtype=vals.dtype, device=vals.device)
+    mu_kept = mu if keep is None else mu * keep  # the P̂ term's weight, (1 − λᵢ)μᵢ
+    halt_value = 0.0 if model.support is None else model.support.halt_value
     if deterministic:
-        # NOPG-D's rows carry no graph. The P̂ term's value is γ μᵀP̂q; its gradient enters
+        # NOPG-D's rows carry no graph. The P̂ term's value is γ μᵀP̂′q; its gradient enters
         # through the policy's actions, as a term whose value is 0 and whose gradient with
         # respect to π(s′ᵢ) is policy_pull's.
-        pull, value = policy_pull(
-            P, q, mu, model.actions.cpu().numpy(), model.h_a.cpu().numpy(), model.gamma
+        pull, value, pq = policy_pull(
+            P, q, mu_kept, model.actions.cpu().numpy(), model.h_a.cpu().numpy(), model.gamma
         )
+        if keep is not None and lk is not None:
+            lam_grad = lk.grad.squeeze(1).cpu().numpy()
+            pull = pull - (model.gamma * mu * (pq - halt_value))[:, None] * lam_grad
+            value += model.gamma * halt_value * float(mu @ (1.0 - keep))
         pull_t = torch.as_tensor(pull, dtype=act_next.dtype, device=act_next.device)
         tilt = (pull_t * act_next.squeeze(1)).sum()
-        surrogate = eps0 @ qt + value + (tilt - tilt.detach())
+        surrogate = eps0 @ qt + halt0 + value + (tilt - tilt.detach())
     else:
-        mut = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
+        mut = torch.as_tensor(mu_kept, dtype=vals.dtype, device=vals.device)
         qk = qt[cols.long()]
-        surrogate = eps0 @ qt + model.gamma * float((mut.unsqueeze(1) * vals * qk).sum())
+        value = model.gamma * float((mut.unsqueeze(1) * vals * qk).sum())
+        if keep is not None:
+            value += model.gamma * halt_value * float(mu @ (1.0 - keep))
+        surrogate = eps0 @ qt + halt0 + value
         if act_next.requires_grad:
             with torch.no_grad():
                 pull_s = stochastic_pull(model, draws, vals, pos, mass, act_next, qk, mut)
+                if keep is not None and lk is not None:
+                    pq = (vals * qk).sum(1)
+                    mu_t = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
+                    w = model.gamma * mu_t * (pq - halt_value)
+                    pull_s = pull_s - w[:, None, None] * lk.grad
             tilt = (pull_s * act_next).sum()
             surrogate = surrogate + (tilt - tilt.detach())
-    return Evaluation(j_hat=float(e0 @ q), surrogate=surrogate, q=q, mu=mu, rows=rows)
+    off = None
+    if lk is not None and u0 is not None:
+        live = (~model.terminal).cpu().numpy()
+        off = off_data_share(
+            float(u0), np.clip(mu, 0.0, None) * live, lk.u.cpu().numpy(), model.gamma
+        )
+    return Evaluation(
+        j_hat=float(e0 @ q) + float(halt0.detach()),
+        surrogate=surrogate,
+        q=q,
+        mu=mu,
+        rows=rows,
+        off_data=off,
+    )

@@ -1,0 +1,179 @@
+"""The support measure and the pessimistic model (nopg/support.py): against a dense loop of
+its equations, its gradient against finite differences, β = 0 against Eq. 34 bit for bit."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from nopg_cli.nopg.objective import evaluate
+from nopg_cli.nopg.support import Support, action_floor, halt_value
+from nopg_cli.policy import make_policy
+from tests.test_nopg_math import F64, gauss_pdf, setup_model, tiny_data
+
+
+def naive_pessimistic(S, A, R, S2, T, mu0, h_s, h_a, sup, gamma, policy_np):
+    """Eq. 34 rows leaking λ = β·clip((log τ − log d)/w, 0, 1) to a state worth V_halt, with
+    d(s, a) = Σⱼ ψⱼ(s) exp(−½‖(aⱼ − a)/h_sup‖²), as plain loops and dense inverses."""
+    n = len(S)
+    h = sup.h.numpy()
+
+    def row(s, start=False):
+        a = policy_np(s)
+        w = np.array([gauss_pdf(s, S[j], h_s) * gauss_pdf(a, A[j], h_a) for j in range(n)])
+        psi = np.array([gauss_pdf(s, S[j], h_s) for j in range(n)])
+        d = sum(psi[j] * math.exp(-0.5 * float(np.sum(((A[j] - a) / h) ** 2))) for j in range(n))
+        # The start's decisions: the density of the action given the state.
+        log_d, tau = (
+            (math.log(d / psi.sum()), sup.log_tau_start) if start else (math.log(d), sup.log_tau)
+        )
+        lam = sup.beta * min(1.0, max(0.0, (tau - log_d) / sup.width))
+        return w / w.sum(), lam
+
+    P, r = np.zeros((n, n)), np.array(R, dtype=float)
+    for i in range(n):
+        if not T[i]:
+            eps, lam = row(S2[i])
+            P[i] = (1 - lam) * eps
+            r[i] += gamma * lam * sup.halt_value
+    starts = [row(s, start=True) for s in mu0]
+    eps0 = np.mean([(1 - lam) * e for e, lam in starts], axis=0)
+    c0 = np.mean([lam * sup.halt_value for _, lam in starts])
+    inv = np.linalg.inv(np.eye(n) - gamma * P)
+    q = inv @ r
+    return q, inv.T @ eps0, float(eps0 @ q + c0)
+
+
+def pessimistic_setup(variant, n=14, da=1, beta=0.8, seed=0):
+    S, A, R, S2, T, mu0 = tiny_data(n=n, da=da, seed=seed)
+    h_s, h_a, gamma = np.array([0.7, 0.9]), np.full(da, 0.4), 0.9
+    model = setup_model(S, A, R, S2, T, mu0, h_s, h_a, gamma, K=n)
+    # A threshold inside the data's range of log densities, a wide ramp: most rows leak part.
+    sup = Support(
+        h=torch.full((da,), 0.15, dtype=F64),
+        log_tau=-1.0,
+        width=4.0,
+        beta=beta,
+        halt_value=-5.0,
+        log_tau_start=-0.5,
+    )
+    net = make_policy(variant, S, np.full(da, -1.0), np.full(da, 1.0), seed=3)
+    return (S, A, R, S2, T, mu0, h_s, h_a, gamma), replace(model, support=sup), net
+
+
+def test_pessimistic_model_equals_dense_loop():
+    data, model, net = pessimistic_setup("d")
+    S, A, R, S2, T, mu0, h_s, h_a, gamma = data
+    n = len(S)
+    with torch.no_grad():
+        ev = evaluate(
+            model, net.draws(torch.as_tensor(S2), None), net.draws(torch.as_tensor(mu0), None), n
+        )
+
+    def policy_np(s):
+        with torch.no_grad():
+            return net(torch.as_tensor(s[None], dtype=F64))[0].numpy()
+
+    q, mu, j = naive_pessimistic(S, A, R, S2, T, mu0, h_s, h_a, model.support, gamma, policy_np)
+    np.testing.assert_allclose(ev.q, q, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(ev.mu, mu, rtol=1e-9, atol=1e-9)
+    assert ev.j_hat == pytest.approx(j, rel=1e-9)
+    # The test is not vacuous: some rows leak, and not all of them fully.
+    assert 0.0 < ev.off_data < 1.0
+
+
+@pytest.mark.parametrize("variant", ["d", "s"])
+@pytest.mark.parametrize("da", [1, 2])
+def test_pessimistic_gradient_matches_finite_differences(variant, da):
+    """The closed-form gradient (rows, leak and start terms) = central differences of Ĵ."""
+    data, model, net = pessimistic_setup(variant, n=20, da=da, seed=2)
+    S2, mu0 = torch.as_tensor(data[3]), torch.as_tensor(data[5])
+    n = len(S2)
+    gen = torch.Generator().manual_seed(0)
+    z = 4
+    eta = torch.randn((n, z, da), generator=gen, dtype=F64) if variant == "s" else None
+    eta0 = torch.randn((len(mu0), z, da), generator=gen, dtype=F64) if variant == "s" else None
+
+    def j_hat():
+        with torch.no_grad():
+            return evaluate(model, net.draws(S2, eta), net.draws(mu0, eta0), n).j_hat
+
+    ev = evaluate(model, net.draws(S2, eta), net.draws(mu0, eta0), n)
+    params = list(net.parameters())
+    grads = torch.autograd.grad(ev.surrogate, params)
+    rng = np.random.default_rng(0)
+    checked = 0
+    for p, g in zip(params, grads, strict=True):
+        flat, gflat = p.data.view(-1), g.view(-1)
+        for i in rng.choice(flat.numel(), size=min(4, flat.numel()), replace=False):
+            old = float(flat[i])
+            flat[i] = old + 1e-6
+            up = j_hat()
+            flat[i] = old - 1e-6
+            down = j_hat()
+            flat[i] = old
+            fd = (up - down) / 2e-6
+            assert float(gflat[i]) == pytest.approx(fd, rel=1e-4, abs=1e-7)
+            checked += abs(fd) > 1e-4
+    assert checked >= 3  # some of the checked components are not ~0
+
+
+@pytest.mark.parametrize("variant", ["d", "s"])
+def test_zero_pessimism_is_eq34_bit_for_bit(variant):
+    _, model, net = pessimistic_setup(variant, beta=0.0)
+    plain = replace(model, support=None)
+    S2 = torch.as_tensor(tiny_data()[3])
+    mu0 = torch.as_tensor(tiny_data()[5])
+    gen = torch.Generator().manual_seed(0)
+    eta = torch.randn((14, 3, 1), generator=gen, dtype=F64) if variant == "s" else None
+    eta0 = torch.randn((3, 3, 1), generator=gen, dtype=F64) if variant == "s" else None
+    out = []
+    for m in (model, plain):
+        ev = evaluate(m, net.draws(S2, eta), net.draws(mu0, eta0), 9)
+        out.append((ev, torch.autograd.grad(ev.surrogate, list(net.parameters()))))
+    (a, ga), (b, gb) = out
+    assert a.j_hat == b.j_hat
+    assert np.array_equal(a.q, b.q) and np.array_equal(a.mu, b.mu)
+    for x, y in zip(ga, gb, strict=True):
+        assert torch.equal(x, y)
+
+
+def test_off_data_actions_are_rated_down_and_reported():
+    """A policy pinned far from every demonstrated action leaks fully: Ĵ moves to the halt
+    value and off_data is 1; the same data with β = 0 rate it as if it acted like them."""
+    data, model, _ = pessimistic_setup("d", beta=1.0)
+    S, A, R, S2, T, mu0, *_ = data
+    n = len(S)
+    far = torch.full((n, 1, 1), 25.0, dtype=F64)  # the data's actions lie in [−1, 1]
+    far0 = torch.full((len(mu0), 1, 1), 25.0, dtype=F64)
+    pess = evaluate(model, far, far0, n)
+    plain = evaluate(
+        replace(model, support=replace(model.support, beta=0.0)), far, far0, n, with_support=True
+    )
+    assert pess.j_hat == pytest.approx(model.support.halt_value)
+    assert pess.off_data == pytest.approx(1.0)
+    assert plain.off_data == pytest.approx(1.0)
+    assert plain.j_hat > pess.j_hat + 1.0
+    # Acting exactly as the data did, at their own states, is supported.
+    own = torch.as_tensor(A, dtype=F64).unsqueeze(1)
+    sup = replace(model.support, log_tau=-30.0, log_tau_start=-30.0)
+    ev = evaluate(replace(model, support=sup), own, far0[:, :, :] * 0, n)
+    assert ev.off_data == pytest.approx(0.0)
+
+
+def test_action_floor_bridges_keyboard_levels_only():
+    keys = np.array([[-1.0], [0.0], [0.0], [1.0], [0.0015], [-0.999]])
+    np.testing.assert_allclose(action_floor(keys, np.array([2.0])), [0.25], rtol=0.01)
+    smooth = np.random.default_rng(0).normal(size=(500, 1))
+    assert action_floor(smooth, np.array([2.0]))[0] == 0.0
+    assert action_floor(np.zeros((10, 1)), np.array([2.0]))[0] == 0.0
+
+
+def test_halt_value_is_the_worst_outcome():
+    assert halt_value(np.array([-1.0, -1.0]), 0.99, can_end=True) == pytest.approx(-100.0)
+    assert halt_value(np.array([0.97, 1.0]), 0.99, can_end=True) == 0.0
+    assert halt_value(np.array([0.97, 1.0]), 0.99, can_end=False) == pytest.approx(97.0)
