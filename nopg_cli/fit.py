@@ -20,11 +20,20 @@ from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import Evaluation, Model, build_model, evaluate, row_bound
 from nopg_cli.nopg.solve import DIRECT_MAX_N, SkeletonILU, WarmStarts
 from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k
-from nopg_cli.policy import PolicyFile, PolicyNet, make_policy
+from nopg_cli.nopg.support import (
+    SUPPORT_RATIO,
+    SUPPORT_WIDTH,
+    Support,
+    action_floor,
+    halt_value,
+    reference_log_tau,
+)
+from nopg_cli.policy import PolicyFile, PolicyNet, clone_actions, make_policy
 from nopg_cli.tasks import Task
 
 DTYPE = torch.float64
 PRECISIONS = ("auto", "float64", "float32")
+INITS = ("auto", "bc", "random")
 
 
 def kernel_dtype(precision: str, n: int) -> torch.dtype:
@@ -63,6 +72,13 @@ class FitConfig:
     recheck_every: int = 50
     device: str = "cpu"
     precision: str = "auto"  # of the kernel and gradient tensors; see ``kernel_dtype``
+    pessimism: float = 1.0  # β of ``nopg.support``: 0 is Eq. 34's model, 1 leaks fully
+    support_bandwidth: tuple[float, ...] | None = None  # None: CV's action bandwidths
+    # The policy's start: "bc" clones the demonstrated actions first, so a pessimistic
+    # model starts where the data support it (a random policy acts off the data nearly
+    # everywhere, where every row leaks and the gradient is 0); "auto": bc when pessimism > 0.
+    init: str = "auto"
+    clone_steps: int = 300
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -73,11 +89,21 @@ class FitConfig:
             raise NopgError("iterations must be ≥ 0 and lr > 0")
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:
             raise NopgError(f"gamma must be in [0, 1), not {self.gamma}")
+        if self.init not in INITS:
+            raise NopgError(f"init must be one of {', '.join(INITS)}")
+        if not 0.0 <= self.pessimism <= 1.0:
+            raise NopgError(f"pessimism must be in [0, 1], not {self.pessimism}")
         if self.k is not None and self.k < 1:
             raise NopgError("k must be ≥ 1")
         if self.candidates < 1 or self.kl_delta <= 0:
             raise NopgError("candidates must be ≥ 1 and kl_delta > 0")
-        for name in ("state_bandwidth", "action_bandwidth", "state_factor", "action_factor"):
+        for name in (
+            "state_bandwidth",
+            "action_bandwidth",
+            "state_factor",
+            "action_factor",
+            "support_bandwidth",
+        ):
             v = getattr(self, name)
             if v is not None and any(not (x > 0 and math.isfinite(x)) for x in v):
                 raise NopgError(f"{name.replace('_', '-')} values must be positive")
@@ -90,6 +116,7 @@ class FitState:
     net: PolicyNet
     history: list[dict[str, float]] = field(default_factory=list)
     stop_reason: str | None = None
+    backtracks: int = 0  # ``AscentGuard``'s step-size halvings
 
 
 def fingerprint(demos: Demos) -> str:
@@ -158,6 +185,7 @@ class Prepared:
     gamma: float
     action_low: np.ndarray  # (dA,) the policy's range, ``policy_bounds``
     action_high: np.ndarray
+    support: Support
 
 
 def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) -> Prepared:
@@ -189,6 +217,12 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
     if ha_over is not None:
         h_a = ha_over
     else:
+        h_a = np.maximum(h_a, action_floor(A, task_high - task_low))
+    # The support kernel: before the shaping and widening that serve the gradient.
+    h_support = _per_dim(cfg.support_bandwidth, A.shape[1], "--support-bandwidth")
+    if h_support is None:
+        h_support = h_a.copy()
+    if ha_over is None:
         # The shape follows the task's bounds (what the actuators span), the widening below
         # the policy's range (which actions it can ask the model about).
         h_a = isotropic_actions(h_a, task_low, task_high)
@@ -206,6 +240,7 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
         At = torch.as_tensor(A, dtype=DTYPE)
         widening = action_widening(next_nb.log_psi, At[next_nb.idx], h_a, low, high, rng, cfg.rho)
         h_a = h_a * widening
+    support = support_model(demos, task, cfg, h_s, h_support, gamma)
     model = build_model(
         torch.as_tensor(A, dtype=DTYPE),
         torch.as_tensor(demos.rewards, dtype=DTYPE),
@@ -214,6 +249,7 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
         mu0_nb,
         torch.as_tensor(h_a, dtype=DTYPE),
         gamma,
+        support,
     )
     return Prepared(
         model=model,
@@ -225,6 +261,31 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
         gamma=gamma,
         action_low=low,
         action_high=high,
+        support=support,
+    )
+
+
+def support_model(
+    demos: Demos, task: Task, cfg: FitConfig, h_s: np.ndarray, h_a: np.ndarray, gamma: float
+) -> Support:
+    """The support measure of ``nopg.support`` for these data: the leave-one-out density
+    reference from each sample's state neighbours without itself, and V_halt."""
+    S, A = demos.observations, demos.actions
+    self_nb = state_neighbours(S, S, h_s, cfg.candidates + 1, DTYPE)
+    At, h = torch.as_tensor(A, dtype=DTYPE), torch.as_tensor(h_a, dtype=DTYPE)
+    if self_nb.k > 1:
+        log_psi, idx = self_nb.log_psi[:, 1:], self_nb.idx[:, 1:]
+    else:  # a single sample: nothing to leave it out against; it supports itself
+        log_psi, idx = self_nb.log_psi, self_nb.idx
+    can_end = task.can_end or bool(demos.terminated.any())
+    log_tau, log_tau_start = reference_log_tau(log_psi, At[idx], At, h, SUPPORT_RATIO)
+    return Support(
+        h=h,
+        log_tau=log_tau,
+        log_tau_start=log_tau_start,
+        width=SUPPORT_WIDTH,
+        beta=cfg.pessimism,
+        halt_value=halt_value(demos.rewards, gamma, can_end),
     )
 
 
@@ -263,7 +324,9 @@ class Updater:
         self.precond = SkeletonILU()
         self.warm = WarmStarts()
 
-    def evaluate(self, k: int, grad: bool = True, rows: bool = False) -> Evaluation:
+    def evaluate(
+        self, k: int, grad: bool = True, rows: bool = False, support: bool = False
+    ) -> Evaluation:
         eta_next, eta0 = (None if e is None else e.to(self.device) for e in self.draws())
         with torch.set_grad_enabled(grad):
             return evaluate(
@@ -274,6 +337,7 @@ class Updater:
                 self.warm.guess(),
                 self.precond,
                 with_rows=rows,
+                with_support=support,
             )
 
     def backward(self, ev: Evaluation) -> bool:
@@ -285,6 +349,11 @@ class Updater:
             p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.net.parameters()
         )
 
+    def restart(self, lr: float) -> None:
+        """A fresh Adam at ``lr`` and no warm starts (after ``AscentGuard`` moved θ back)."""
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=lr)
+        self.warm = WarmStarts()
+
     def step(self, ev: Evaluation) -> None:
         self.opt.step()
         self.warm.push(ev.q, ev.mu)
@@ -295,6 +364,46 @@ class Updater:
         return {"mean": float(beta.mean()), "median": float(beta.median())}
 
 
+class AscentGuard:
+    """Backtracking for the pessimistic model's ascent, and its best policy.
+
+    The leak ramps over a few nats of log density, so Ĵ has cliffs: an Adam step of lr in
+    every weight can carry the policy off the data, where every row leaks fully and the
+    gradient is 0, and the fit never comes back (two noise-free mountaincar demos, lr
+    1e-2: Ĵ −81.6 → −100 in 6 updates, and −100 for the remaining 494; at lr 1e-3 it
+    climbs steadily). When Ĵ drops by more than ``DROP`` × the span of returns the data
+    allow below the best so far, the guard restores the best parameters, halves the
+    learning rate and restarts Adam and the warm starts. ``run_fit`` returns the best
+    policy if the last one is worse. Eq. 34's model (β = 0) runs without it, unchanged.
+    """
+
+    DROP = 0.02
+    MIN_LR = 1e-5
+
+    def __init__(self, prep: Prepared, demos: Demos, task: Task, lr: float) -> None:
+        can_end = task.can_end or bool(demos.terminated.any())
+        span = abs(best_value(demos.rewards, prep.gamma, can_end) - prep.support.halt_value)
+        self.tol = self.DROP * span
+        self.lr = lr
+        self.best: dict[str, torch.Tensor] | None = None
+        self.best_j = -math.inf
+        self.backtracks = 0
+
+    def accept(self, j_hat: float, net: PolicyNet, up: Updater) -> bool:
+        """Whether to step from these parameters (else they were replaced by the best)."""
+        if j_hat >= self.best_j:
+            self.best_j = j_hat
+            self.best = {kk: v.clone() for kk, v in net.state_dict().items()}
+            return True
+        if j_hat >= self.best_j - self.tol or self.best is None or self.lr <= self.MIN_LR:
+            return True
+        net.load_state_dict(self.best)
+        self.lr *= 0.5
+        self.backtracks += 1
+        up.restart(self.lr)
+        return False
+
+
 def run_fit(
     demos: Demos, task: Task, cfg: FitConfig, *, progress: bool = True
 ) -> tuple[PolicyFile, FitState]:
@@ -303,6 +412,8 @@ def run_fit(
     prep = prepare(demos, task, cfg, rng)
     low, high = prep.action_low, prep.action_high
     net = make_policy(cfg.variant, demos.observations, low, high, cfg.seed)
+    if cfg.init == "bc" or (cfg.init == "auto" and cfg.pessimism > 0):
+        clone_actions(net, demos.observations, demos.actions, cfg.clone_steps, seed=cfg.seed)
     up = Updater(prep, net, cfg, demos.n)
     bounds = {"initial": up.bound()}
     first = up.evaluate(up.model.next_nb.k, grad=False, rows=cfg.k is None)
@@ -314,6 +425,7 @@ def run_fit(
     k = min(k, up.model.next_nb.k)  # ≤ candidates
     state = FitState(net=net)
     good = {kk: v.clone() for kk, v in net.state_dict().items()}
+    guard = AscentGuard(prep, demos, task, cfg.lr) if up.model.pessimistic else None
     # disable=None: a bar on a terminal, silence in logs and pipes (make demo, CI).
     bar = tqdm(
         range(cfg.iterations), disable=None if progress else True, desc="nopg fit", unit="it"
@@ -329,6 +441,8 @@ def run_fit(
             good = {kk: v.clone() for kk, v in net.state_dict().items()}
             state.history.append({"update": it, "j_hat": ev.j_hat, "k": k})
             bar.set_postfix(J=f"{ev.j_hat:.4g}", k=k)
+            if guard is not None and not guard.accept(ev.j_hat, net, up):
+                continue
             up.step(ev)
             if recheck and ev.rows is not None:
                 if float(mean_kl_per_k(ev.rows)[k - 1]) > cfg.kl_delta:
@@ -341,14 +455,32 @@ def run_fit(
     # evaluate to one; then fall back to the last parameters that evaluated finite.
     final = None
     if state.stop_reason is None or state.stop_reason == "interrupted":
-        final = up.evaluate(k, grad=False)
+        final = up.evaluate(k, grad=False, support=True)
     if final is None or not math.isfinite(final.j_hat):
         net.load_state_dict(good)
-        final = up.evaluate(k, grad=False)
+        final = up.evaluate(k, grad=False, support=True)
+    if guard is not None and guard.best is not None and final.j_hat < guard.best_j:
+        net.load_state_dict(guard.best)  # the pessimistic model's best policy of the fit
+        final = up.evaluate(k, grad=False, support=True)
+    if guard is not None:
+        state.backtracks = guard.backtracks
     bounds["final"] = up.bound()
     net.to("cpu")
     meta = _metadata(demos, task, cfg, prep, k, state, final.j_hat, low, high)
     meta["truncation_bound"] = bounds
+    meta["support"] = support_metadata(prep.support, final.off_data)
+    can_end = task.can_end or bool(demos.terminated.any())
+    meta["support"]["top_value"] = best_value(demos.rewards, prep.gamma, can_end)
+    if final.off_data is not None and final.off_data > OFF_DATA_WARNING:
+        meta["warnings"].append(off_data_warning(final.off_data))
+    worst = meta["support"]["halt_value"]
+    span = abs(meta["support"]["top_value"] - worst)
+    if math.isfinite(final.j_hat) and final.j_hat <= worst + WORST_TOLERANCE * span:
+        meta["warnings"].append(
+            f"the model rates the fitted policy at J_hat {final.j_hat:.4g}, about the worst "
+            f"return the data allow ({worst:.4g}): it found no policy that does better on "
+            "these data (record demonstrations that reach the goal from more states)"
+        )
     snapshot = {
         "support_states": torch.as_tensor(demos.observations, dtype=DTYPE),
         "support_actions": torch.as_tensor(demos.actions, dtype=DTYPE),
@@ -357,8 +489,43 @@ def run_fit(
         "mu": torch.as_tensor(final.mu),
         "h_s": torch.as_tensor(prep.h_s),
         "h_a": torch.as_tensor(prep.h_a),
+        # For eval's preview of the support measure (``evaluate.model_preview``).
+        "support_terminated": torch.as_tensor(demos.terminated),
+        "mu0_states": prep.mu0_states,
     }
     return PolicyFile(net=net, metadata=meta, model=snapshot), state
+
+
+OFF_DATA_WARNING = 0.10
+WORST_TOLERANCE = 0.02  # of the span between the worst and the best return the data allow
+
+
+def off_data_warning(off: float) -> str:
+    return (
+        f"the model predicts {100 * off:.0f}% of the policy's visits act where no "
+        "demonstration acted alike, so J_hat is a guess there; record demonstrations where "
+        "the policy goes (nopg eval --png shows where)"
+    )
+
+
+def best_value(rewards: np.ndarray, gamma: float, can_end: bool) -> float:
+    """The best return the data allow: r_max/(1 − γ), or 0 where episodes end and that is
+    better; with ``halt_value`` it spans the scale on which ``eval`` judges Ĵ's error."""
+    best = float(np.max(rewards)) / (1.0 - gamma)
+    return max(best, 0.0) if can_end else best
+
+
+def support_metadata(sup: Support, off_data: float | None) -> dict[str, Any]:
+    """The support measure's settings (``eval`` recomputes it) and the fit's off-data share."""
+    return {
+        "h": sup.h.tolist(),
+        "log_tau": sup.log_tau,
+        "log_tau_start": sup.log_tau_start,
+        "width": sup.width,
+        "pessimism": sup.beta,
+        "halt_value": sup.halt_value,
+        "off_data": off_data,
+    }
 
 
 def _metadata(demos, task, cfg, prep, k, state, j_hat, low, high) -> dict[str, Any]:
@@ -385,6 +552,7 @@ def _metadata(demos, task, cfg, prep, k, state, j_hat, low, high) -> dict[str, A
         "j_hat": j_hat,
         "history": state.history,
         "stop_reason": state.stop_reason,
+        "backtracks": state.backtracks,
         "warnings": data_warnings(demos, prep.gamma),
         "config": asdict(cfg),
         "package_version": __version__,

@@ -103,6 +103,35 @@ def make_policy(
     return net.double()
 
 
+def clone_actions(
+    net: PolicyNet,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    steps: int,
+    lr: float = 1e-2,
+    max_points: int = 5000,
+    seed: int = 0,
+) -> PolicyNet:
+    """Behaviour cloning: fit the policy's (mean) action to the demonstrated ones, full
+    batch, ``steps`` Adam steps on ‖π(s) − a‖² over at most ``max_points`` samples (a seeded
+    subsample). obs: (n, dS); actions: (n, dA), clipped to the policy's range first."""
+    rng = np.random.default_rng(seed)
+    if len(obs) > max_points:
+        sel = rng.choice(len(obs), max_points, replace=False)
+        obs, actions = obs[sel], actions[sel]
+    low = (net.centre - net.half_range).detach().numpy()
+    high = (net.centre + net.half_range).detach().numpy()
+    o = torch.as_tensor(obs, dtype=torch.float64)
+    a = torch.as_tensor(np.clip(actions, low, high), dtype=torch.float64)
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    for _ in range(steps):
+        opt.zero_grad()
+        loss = ((net(o) - a) ** 2).mean()
+        loss.backward()
+        opt.step()
+    return net
+
+
 @dataclass
 class PolicyFile:
     """A loaded policy: the network, its metadata, and the NOPG model snapshot."""

@@ -57,6 +57,9 @@ class Task:
     description: str = ""
     state_labels: tuple[str, ...] = ()
     keymap: KeyMap | None = None
+    # Whether an episode can end before its horizon (a fall, a goal): then an absorbing
+    # state worth 0 is a possible outcome, which the pessimistic model's V_halt considers.
+    can_end: bool = False
 
     # -- the environment ------------------------------------------------------------------
     def make_env(self, render_mode: str | None = None, horizon: int | None = None) -> gym.Env:

@@ -21,6 +21,7 @@ class CartPoleTask(Task):
             noise_std=1.0,
             eval_episodes=5,
             description="continuous cart-pole stabilisation (voltage in [-24, 24] V), 1e4 steps",
+            can_end=True,
             state_labels=("theta", "x_dot", "theta_dot"),
             keymap=KeyMap(
                 bindings=(("left", (-6.0,)), ("right", (6.0,))),

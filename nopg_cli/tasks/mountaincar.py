@@ -29,6 +29,7 @@ class MountainCarTask(Task):
             noise_std=0.25,
             eval_episodes=20,
             description="MountainCarContinuous-v0, reward -1/step, ends at the flag, 500 steps",
+            can_end=True,
             state_labels=("x", "x_dot"),
             keymap=KeyMap(
                 bindings=(("left", (-1.0,)), ("right", (1.0,))),
