@@ -278,7 +278,8 @@ def evaluate_cmd(
     """Roll out POLICY with its task's evaluation protocol and show how good it is and why.
 
     Prints returns (95% CI), success rate and length next to the model's own estimate J_hat
-    (same discounting) and the share of predicted visitation where the data are thin.
+    (same discounting), a warning where J_hat overrates the rollouts, and the share of the
+    model's predicted decisions taken where the demonstrations do not support them.
     """
     from nopg_cli.evaluate import build_eval_data
     from nopg_cli.policy import load_policy
@@ -420,6 +421,21 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
     help="Multiply the action bandwidths (CV and bound-relative shape, or --action-bandwidth) "
     "instead of the automatic widening.",
 )
+@click.option(
+    "--pessimism",
+    type=click.FloatRange(0.0, 1.0),
+    default=1.0,
+    show_default=True,
+    help="How much of a row's mass the model gives, where the data do not support the "
+    "policy's action, to an absorbing state worth the worst return the data allow "
+    "(0: the thesis' model, which trusts the nearest data everywhere).",
+)
+@click.option(
+    "--support-bandwidth",
+    default=None,
+    help="Comma-separated action bandwidths of the support measure  [default: CV's, "
+    "before widening]",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing policy file.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
@@ -440,6 +456,8 @@ def fit(
     action_bandwidth: str | None,
     state_factor: str | None,
     action_factor: str | None,
+    pessimism: float,
+    support_bandwidth: str | None,
     force: bool,
     quiet: bool,
 ) -> None:
@@ -477,6 +495,8 @@ def fit(
         action_factor=_floats(action_factor),
         device=device,
         precision=precision,
+        pessimism=pessimism,
+        support_bandwidth=_floats(support_bandwidth),
     )
     pf, state = run_fit(demos, task, cfg, progress=not quiet)
     save_policy(out, pf, overwrite=force)  # re-checked: another fit may have written it
@@ -484,7 +504,9 @@ def fit(
     click.echo(
         f"wrote {out}: NOPG-{variant.upper()} on {m['n']} transitions, "
         f"J_hat {m['j_hat']:.4g}, k {m['k']}, h_s {_fmt(m['h_s'])}, "
-        f"h_a {_fmt(m['h_a'])} (widened x{_fmt(m['action_widening'])})"
+        f"h_a {_fmt(m['h_a'])} (widened x{_fmt(m['action_widening'])}), "
+        f"{100 * (1 - m['support']['off_data']):.0f}% of its predicted visits supported by "
+        f"the data (pessimism {m['support']['pessimism']:g})"
     )
     for line in m["warnings"]:
         click.echo(f"warning: {', '.join(map(str, files))}: {line}", err=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -10,6 +11,9 @@ import numpy as np
 import torch
 
 from nopg_cli.nopg.maps import basis, project, thin_fraction, thin_mass
+from nopg_cli.nopg.neighbours import state_neighbours
+from nopg_cli.nopg.objective import off_data_share
+from nopg_cli.nopg.support import Support, conditional, log_density, unsupported
 from nopg_cli.policy import PolicyFile, PolicyNet
 from nopg_cli.tasks import Task
 
@@ -194,15 +198,54 @@ def phase_maps(pf: PolicyFile, task: Task, size: int = 64, seed: int = 0) -> Pha
     )
 
 
+def support_off_data(pf: PolicyFile, seed: int = 0) -> float | None:
+    """``objective.off_data_share`` of the stored policy, recomputed from the policy file
+    with the fit's support measure (None for files written before it existed)."""
+    m, meta = pf.model, pf.metadata
+    if "support" not in meta or "mu0_states" not in m or "support_terminated" not in m:
+        return None
+    sp = meta["support"]
+    h = torch.as_tensor(sp["h"], dtype=torch.float64)
+    sup = Support(
+        h,
+        float(sp["log_tau"]),
+        float(sp["width"]),
+        0.0,
+        float(sp["halt_value"]),
+        float(sp.get("log_tau_start", 0.0)),
+    )
+    S, A = m["support_states"].numpy(), m["support_actions"].to(torch.float64)
+    h_s, k = m["h_s"].numpy(), min(len(S), int(meta.get("candidates", 128)))
+    z = int(meta.get("config", {}).get("mc_policy", 15))
+
+    def u_at(states: np.ndarray, start: bool = False) -> torch.Tensor:
+        nb = state_neighbours(S, states, h_s, k)
+        act = _policy_draws(pf.net, states, seed, z)
+        log_d = log_density(nb.log_psi, A[nb.idx], act, h)
+        if start:
+            return unsupported(sup.at_start(), conditional(log_d, nb.log_psi)).mean(1)
+        return unsupported(sup, log_d).mean(1)
+
+    live = ~m["support_terminated"].numpy().astype(bool)
+    mu = np.clip(m["mu"].numpy(), 0.0, None) * live
+    u = u_at(m["support_next_states"].numpy()).numpy() * live
+    u0 = float(u_at(m["mu0_states"].numpy(), start=True).mean())
+    return off_data_share(u0, mu, u, float(meta["gamma"]))
+
+
 def model_preview(pf: PolicyFile) -> dict[str, float | str | None]:
-    """What the model predicts with no rollout: Ĵ and the share of its predicted visitation
-    where the policy acts outside the demonstrations' (state, action) support."""
+    """What the model predicts with no rollout: Ĵ and the share of the policy's predicted
+    decisions taken where the demonstrations do not support them (``support_off_data``;
+    older files: the joint-density ``thin_mass`` with the fit's widened bandwidths)."""
     m = pf.model
     out: dict[str, float | str | None] = {
         "j_hat": float(pf.metadata.get("j_hat", float("nan"))),
         "gamma": float(pf.metadata["gamma"]),
     }
-    if "support_next_states" in m:
+    off = support_off_data(pf)
+    if off is not None:
+        out["thin_mass"] = off
+    elif "support_next_states" in m:
         nxt = m["support_next_states"]
         with torch.no_grad():
             act = pf.net(nxt)
@@ -211,6 +254,22 @@ def model_preview(pf: PolicyFile) -> dict[str, float | str | None]:
         queries = np.concatenate([nxt.numpy(), act.numpy()], axis=1)
         out["thin_mass"] = thin_mass(m["mu"].numpy(), queries, support, h)
     return out
+
+
+OVERRATE_TOLERANCE = 0.15  # of the span between the worst and the best return the data allow
+
+
+def overrated_by(meta: dict, disc_mean: float, disc_half: float) -> float | None:
+    """How far the model's Ĵ lies above the rollouts' discounted return beyond its 95%
+    interval and a tolerance of ``OVERRATE_TOLERANCE`` × |best − worst| (the returns the
+    data allow, stored by ``fit``), or None when it does not (or the file cannot tell)."""
+    sp = meta.get("support") or {}
+    j_hat = float(meta.get("j_hat", float("nan")))
+    if "top_value" not in sp or not math.isfinite(j_hat):
+        return None
+    tol = OVERRATE_TOLERANCE * abs(float(sp["top_value"]) - float(sp["halt_value"]))
+    gap = j_hat - (disc_mean + disc_half)
+    return gap if gap > tol else None
 
 
 def build_eval_data(
@@ -247,8 +306,12 @@ def build_eval_data(
             return_max=float(returns.max()),
             length_mean=float(np.mean([e.length for e in eps])),
             success_rate=float(np.mean(flags)) if flags else None,
-            discounted_mean=float(np.mean([e.discounted(gamma) for e in eps])),
         )
+        disc_mean, disc_half = mean_ci95(np.array([e.discounted(gamma) for e in eps]))
+        summary.update(discounted_mean=disc_mean, discounted_ci95=disc_half)
+        summary["overrated_by"] = overrated_by(pf.metadata, disc_mean, disc_half)
+        if flags and not all(flags):
+            summary["failed_episodes"] = float(len(flags) - sum(flags))
         if "support_states" in pf.model:
             visited = np.concatenate([e.observations for e in eps])
             summary["rollout_thin"] = thin_fraction(

@@ -93,7 +93,10 @@ def eval_summary(name: str, summary: dict[str, float | str | None]) -> str:
                 else f"{100 * float(summary['success_rate'] or 0):.0f}%",
             ],
             ["mean length", num("length_mean")],
-            [f"discounted return (γ={num('gamma', 'g')})", num("discounted_mean", ".4g")],
+            [
+                f"discounted return (γ={num('gamma', 'g')}) ± 95% CI",
+                f"{num('discounted_mean', '.4g')} ± {num('discounted_ci95', '.2g')}",
+            ],
         ]
     rows.append([f"model's J_hat (γ={num('gamma', 'g')})", num("j_hat", ".4g")])
     thin = summary.get("thin_mass")
@@ -108,6 +111,21 @@ def eval_summary(name: str, summary: dict[str, float | str | None]) -> str:
             f"\nwarning: the model predicts {100 * float(thin):.0f}% of the policy's visits "
             "acting where no demonstration acted alike: it leads the system outside the "
             "data's support, so J_hat is an extrapolation there"
+        )
+    failed = summary.get("failed_episodes")
+    if failed is not None:
+        out += (
+            f"\nwarning: {float(failed):.0f} of {num('episodes', '.0f')} episodes fail the "
+            "task's success test"
+        )
+    over = summary.get("overrated_by")
+    if over is not None:
+        out += (
+            f"\nwarning: the model overrates this policy by {float(over):.4g} (J_hat "
+            f"{num('j_hat', '.4g')} against a discounted return of "
+            f"{num('discounted_mean', '.4g')}): it acts where the demonstrations mislead the "
+            "model; record demonstrations where the policy goes (nopg eval --png shows where) "
+            "and fit again"
         )
     if visited is not None and float(visited) > THIN_WARNING:
         out += (
