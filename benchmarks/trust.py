@@ -1,0 +1,220 @@
+"""Trust: does the fit return a working controller on realistic data, and does it say so
+when it does not? Issue 11's cases, NOPG-D with ``FitConfig`` defaults, for each model
+setting (``--pessimism 1``, the default, against 0, the thesis' Eq. 34):
+
+- mountaincar, scripted (keyboard-style: −1 / 0 / +1) demonstrations, 2, 4 and 10 of them,
+  with the task's action noise and with ``--noise 0``; works = every one of the 20
+  evaluation episodes reaches the flag;
+- pendulum, random data, 10³ and 10⁴ samples; works = return ≥ −500 from the bottom;
+- cart-pole, random data, 10³ and 3·10³ samples; works = all 5 episodes balance 10⁴ steps.
+
+Each cell records its data in process, fits, and runs ``nopg eval``'s own code
+(``build_eval_data``), so "flagged" means what a user would see: a ``fit`` warning (data
+that cannot rank policies, predicted visits off the data, Ĵ at the worst return) or an
+``eval`` warning (J_hat overrates the rollouts; off-data visits; rollouts where the data
+are thin). Cells run in a process pool, one torch thread each.
+
+    python -m benchmarks.trust [--quick] [--seeds N] [--jobs N] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import RESULTS, fmt_ci, record, table, write_report
+
+THIN = 0.10  # report.THIN_WARNING
+
+
+@dataclass(frozen=True)
+class Case:
+    task: str
+    source: str
+    size: int  # episodes (script) or samples (random)
+    noise: float | None  # None: the task's own
+
+
+CASES = (
+    *(Case("mountaincar", "script", n, None) for n in (2, 4, 10)),
+    *(Case("mountaincar", "script", n, 0.0) for n in (2, 4, 10)),
+    Case("pendulum", "random", 1000, 0.0),
+    Case("pendulum", "random", 10_000, 0.0),
+    Case("cartpole", "random", 1000, 0.0),
+    Case("cartpole", "random", 3000, 0.0),
+)
+QUICK_CASES = (Case("mountaincar", "script", 2, None), Case("mountaincar", "script", 2, 0.0))
+SETTINGS = {"pessimism 1 (default)": 1.0, "pessimism 0 (Eq. 34)": 0.0}
+
+
+def label(c: Case) -> str:
+    what = f"{c.size} demos" if c.source == "script" else f"{c.size} random samples"
+    noise = "" if c.noise is None or c.source != "script" else f", noise {c.noise:g}"
+    return f"{c.task}, {what}{noise}"
+
+
+def works(task: str, summary: dict, episodes) -> bool:
+    if task == "mountaincar":
+        return all(bool(e.success) for e in episodes)
+    if task == "pendulum":
+        return float(summary["return_mean"]) >= -500.0
+    return all(e.length >= 10_000 for e in episodes)
+
+
+def run_cell(args: tuple[Case, int, float, int]) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    from nopg_cli.evaluate import build_eval_data
+    from nopg_cli.fit import FitConfig, run_fit
+    from nopg_cli.tasks import get_task
+
+    case, seed, beta, iterations = args
+    task = get_task(case.task)
+    noise = task.noise_std if case.noise is None else case.noise
+    how = {"episodes": case.size} if case.source == "script" else {"samples": case.size}
+    demos = record(task, case.source, seed, noise=noise, **how)
+    cfg = replace(FitConfig(seed=seed, pessimism=beta), iterations=iterations)
+    t0 = time.perf_counter()
+    pf, _ = run_fit(demos, task, cfg, progress=False)
+    fit_s = time.perf_counter() - t0
+    data = build_eval_data(pf, task, episodes=task.eval_episodes, seed=0)
+    s = data.summary
+    eval_flags = [
+        s.get("overrated_by") is not None,
+        s.get("failed_episodes") is not None,
+        float(s.get("thin_mass") or 0.0) > THIN,
+        float(s.get("rollout_thin") or 0.0) > THIN,
+    ]
+    return {
+        "case": case,
+        "seed": seed,
+        "beta": beta,
+        "works": works(case.task, s, data.episodes),
+        "return": float(s["return_mean"]),
+        "steps": float(s["length_mean"]),
+        "success": s.get("success_rate"),
+        "j_hat": float(pf.metadata["j_hat"]),
+        "discounted": float(s["discounted_mean"]),
+        "off_data": float(pf.metadata["support"]["off_data"] or 0.0),
+        "fit_flag": bool(pf.metadata["warnings"]),
+        "eval_flag": any(eval_flags),
+        "fit_s": fit_s,
+    }
+
+
+def flagged(rs: list[dict]) -> str:
+    fit = sum(r["fit_flag"] for r in rs)
+    anyf = sum(r["fit_flag"] or r["eval_flag"] for r in rs)
+    return f"{fit} / {anyf} of {len(rs)}"
+
+
+def report(rows: list[dict], settings: dict[str, float], seeds: int, iterations: int) -> str:
+    out = [
+        f"{seeds} seeds per cell, {iterations} updates, NOPG-D, `FitConfig` defaults except "
+        "`pessimism`. Mean ± 95% t-interval over seeds. 'works' counts seeds whose policy "
+        "passes the task's success test (module docstring); 'flagged' counts the seeds "
+        "whose `fit` (before any rollout) or `fit` or `eval` printed a warning, split by "
+        "working and failing policies (honest: every failing one flagged, few working ones). "
+        "`eval` warns when an episode fails the task's success test, so for mountaincar and "
+        "cart-pole 'any' counts every failing policy by construction; the 'fit' count and "
+        "the pendulum rows are the ones that test the model's own honesty."
+    ]
+    header = [
+        "case",
+        "setting",
+        "works",
+        "steps (mc) / return",
+        "model's Ĵ",
+        "rollouts' discounted return",
+        "off-data share (fit)",
+        "failing flagged: fit / any",
+        "working flagged: fit / any",
+        "fit s",
+    ]
+    body = []
+    cases = list(dict.fromkeys(r["case"] for r in rows))
+    for c in cases:
+        for name, beta in settings.items():
+            rs = [r for r in rows if r["case"] == c and r["beta"] == beta]
+            if not rs:
+                continue
+            ok = [r for r in rs if r["works"]]
+            bad = [r for r in rs if not r["works"]]
+            metric = "steps" if c.task == "mountaincar" else "return"
+            per_seed = " / ".join(f"{r[metric]:.0f}" for r in sorted(rs, key=lambda r: r["seed"]))
+            body.append(
+                [
+                    label(c),
+                    name,
+                    f"{len(ok)}/{len(rs)}",
+                    f"{fmt_ci([r[metric] for r in rs])} ({per_seed})",
+                    fmt_ci([r["j_hat"] for r in rs]),
+                    fmt_ci([r["discounted"] for r in rs]),
+                    fmt_ci([r["off_data"] for r in rs], 3),
+                    flagged(bad),
+                    flagged(ok),
+                    f"{np.mean([r['fit_s'] for r in rs]):.0f}",
+                ]
+            )
+    out.append(table(header, body))
+    for name, beta in settings.items():
+        rs = [r for r in rows if r["beta"] == beta]
+        bad = [r for r in rs if not r["works"]]
+        ok = [r for r in rs if r["works"]]
+        out.append(
+            f"**{name}**, all cells: {len(ok)}/{len(rs)} work; failing policies flagged "
+            f"(by fit / by fit or eval) {flagged(bad)}, working ones {flagged(ok)}."
+        )
+    return "\n\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="two mountaincar cells, 1 seed, 50 updates")
+    p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default 5; quick 1)")
+    p.add_argument("--iterations", type=int, default=None, help="updates (default 500)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="cells at once")
+    p.add_argument("--cases", default=None, help="comma-separated case indices to run")
+    p.add_argument("--out", type=Path, default=None, help="report path")
+    args = p.parse_args(argv)
+    seeds = args.seeds or (1 if args.quick else 5)
+    iterations = args.iterations or (50 if args.quick else 500)
+    cases = QUICK_CASES if args.quick else CASES
+    if args.cases:
+        cases = tuple(cases[int(i)] for i in args.cases.split(","))
+    out = args.out or (RESULTS / "trust.md")
+    cells = [(c, s, b, iterations) for c in cases for b in SETTINGS.values() for s in range(seeds)]
+    # Longest cells first, so the pool's last cell is a short one.
+    cells.sort(key=lambda x: -x[0].size * (10 if x[0].task != "mountaincar" else 1000))
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        rows = []
+        for r in pool.map(run_cell, cells):
+            rows.append(r)
+            print(
+                f"{label(r['case'])} seed {r['seed']} pessimism {r['beta']:g}: works "
+                f"{r['works']}, return {r['return']:.1f}, Ĵ {r['j_hat']:.1f}, flagged "
+                f"{r['fit_flag'] or r['eval_flag']}, {r['fit_s']:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+    rows.sort(key=lambda r: (cases.index(r["case"]), -r["beta"], r["seed"]))
+    write_report(
+        out,
+        "Trust: working controllers and honest warnings",
+        report(rows, SETTINGS, seeds, iterations),
+        threads=1,
+    )
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
