@@ -53,6 +53,9 @@ class Model:
     h_a: Tensor
     gamma: float
     support: Support | None = None  # the pessimistic leak (``support``); None: Eq. 34
+    # (n,) what ``to`` subtracted from each next state's log ψ: the support measure is a
+    # density, not a ratio within a row, and adds it back.
+    next_shift: Tensor | None = None
 
     @property
     def pessimistic(self) -> bool:
@@ -75,24 +78,34 @@ class Model:
         def f(x: Tensor) -> Tensor:
             return x.to(device=device, dtype=dtype or x.dtype)
 
-        def nb(x: Neighbours) -> Neighbours:
-            log_psi = x.log_psi
-            if dtype is not None and dtype != log_psi.dtype:
-                log_psi = log_psi - log_psi.max(dim=1, keepdim=True).values
+        def shift(x: Neighbours) -> Tensor | None:
+            if dtype is None or dtype == x.log_psi.dtype:
+                return None
+            return x.log_psi.max(dim=1).values
+
+        def nb(x: Neighbours, by: Tensor | None) -> Neighbours:
+            log_psi = x.log_psi if by is None else x.log_psi - by.unsqueeze(1)
             return Neighbours(idx=x.idx.to(device), log_psi=f(log_psi))
+
+        next_shift = shift(self.next_nb)
+        if next_shift is not None and self.next_shift is not None:
+            next_shift = next_shift + self.next_shift.to(next_shift)
+        elif next_shift is None:
+            next_shift = self.next_shift
 
         return Model(
             actions=f(self.actions),
             rewards=f(self.rewards),
             terminal=self.terminal.to(device),
-            next_nb=nb(self.next_nb),
-            mu0_nb=nb(self.mu0_nb),
+            next_nb=nb(self.next_nb, shift(self.next_nb)),
+            mu0_nb=nb(self.mu0_nb, shift(self.mu0_nb)),
             nbr_actions_next=f(self.nbr_actions_next),
             nbr_actions_mu0=f(self.nbr_actions_mu0),
             next_cols32=self.next_cols32.to(device),
             h_a=f(self.h_a),
             gamma=self.gamma,
             support=None if self.support is None else self.support.to(device, dtype),
+            next_shift=None if next_shift is None else next_shift.to(device, torch.float64),
         )
 
     @property
@@ -332,6 +345,8 @@ def row_leak(model: Model, act_next: Tensor) -> Leak:
     sup = model.support
     assert sup is not None
     log_d, g = log_density_grad(model.next_nb.log_psi, model.nbr_actions_next, act_next, sup.h)
+    if model.next_shift is not None:  # back to the density the threshold was made with
+        log_d = log_d + model.next_shift.to(log_d.dtype).unsqueeze(1)
     lam, dlam = leak(sup, log_d, g)
     live = (~model.terminal).to(lam.dtype)
     z = act_next.shape[1]
