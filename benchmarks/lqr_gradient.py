@@ -156,7 +156,8 @@ def make_dataset(seed: int, variant: str) -> Dataset:
         demos = record(task, "script", seed, noise, episodes=EPISODES)
     finally:
         lqr_task.K_INIT = saved
-    cfg = FitConfig(variant=variant, k=K_ROWS[variant], mc_mu0=1, seed=seed)
+    # The thesis' gradient estimators, so Eq. 34's model (tests/test_lqr_gradient.py says why).
+    cfg = FitConfig(variant=variant, k=K_ROWS[variant], mc_mu0=1, seed=seed, pessimism=0.0)
     t0 = time.perf_counter()
     prep = prepare(demos, task, cfg, np.random.default_rng(seed))
     prepare_s = time.perf_counter() - t0

@@ -51,7 +51,13 @@ CASES = (
     Case("cartpole", "random", 3000, 0.0),
 )
 QUICK_CASES = (Case("mountaincar", "script", 2, None), Case("mountaincar", "script", 2, 0.0))
-SETTINGS = {"pessimism 1 (default)": 1.0, "pessimism 0 (Eq. 34)": 0.0}
+# name → FitConfig overrides; the first is the CLI's default.
+SETTINGS: dict[str, dict] = {
+    "default (pessimism 1)": {},
+    "Eq. 34 (pessimism 0)": {"pessimism": 0.0},
+    "pessimism 1, rival Eq. 34 fit": {"rival": True},
+}
+DEFAULT_SETTINGS = ("default (pessimism 1)", "Eq. 34 (pessimism 0)")
 
 
 def label(c: Case) -> str:
@@ -68,7 +74,7 @@ def works(task: str, summary: dict, episodes) -> bool:
     return all(e.length >= 10_000 for e in episodes)
 
 
-def run_cell(args: tuple[Case, int, float, int]) -> dict:
+def run_cell(args: tuple[Case, int, str, int]) -> dict:
     import torch
 
     torch.set_num_threads(1)
@@ -77,12 +83,12 @@ def run_cell(args: tuple[Case, int, float, int]) -> dict:
     from nopg_cli.fit import FitConfig, run_fit
     from nopg_cli.tasks import get_task
 
-    case, seed, beta, iterations = args
+    case, seed, setting, iterations = args
     task = get_task(case.task)
     noise = task.noise_std if case.noise is None else case.noise
     how = {"episodes": case.size} if case.source == "script" else {"samples": case.size}
     demos = record(task, case.source, seed, noise=noise, **how)
-    cfg = replace(FitConfig(seed=seed, pessimism=beta), iterations=iterations)
+    cfg = replace(FitConfig(seed=seed, **SETTINGS[setting]), iterations=iterations)
     t0 = time.perf_counter()
     pf, _ = run_fit(demos, task, cfg, progress=False)
     fit_s = time.perf_counter() - t0
@@ -97,7 +103,8 @@ def run_cell(args: tuple[Case, int, float, int]) -> dict:
     return {
         "case": case,
         "seed": seed,
-        "beta": beta,
+        "setting": setting,
+        "chosen": pf.metadata["selection"]["chosen"],
         "works": works(case.task, s, data.episodes),
         "return": float(s["return_mean"]),
         "steps": float(s["length_mean"]),
@@ -117,10 +124,11 @@ def flagged(rs: list[dict]) -> str:
     return f"{fit} / {anyf} of {len(rs)}"
 
 
-def report(rows: list[dict], settings: dict[str, float], seeds: int, iterations: int) -> str:
+def report(rows: list[dict], settings: list[str], seeds: int, iterations: int) -> str:
     out = [
         f"{seeds} seeds per cell, {iterations} updates, NOPG-D, `FitConfig` defaults except "
-        "`pessimism`. Mean ± 95% t-interval over seeds. 'works' counts seeds whose policy "
+        "as the setting says (`benchmarks/trust.py` SETTINGS). Mean ± 95% t-interval over "
+        "seeds. 'works' counts seeds whose policy "
         "passes the task's success test (module docstring); 'flagged' counts the seeds "
         "whose `fit` (before any rollout) or `fit` or `eval` printed a warning, split by "
         "working and failing policies (honest: every failing one flagged, few working ones). "
@@ -143,8 +151,8 @@ def report(rows: list[dict], settings: dict[str, float], seeds: int, iterations:
     body = []
     cases = list(dict.fromkeys(r["case"] for r in rows))
     for c in cases:
-        for name, beta in settings.items():
-            rs = [r for r in rows if r["case"] == c and r["beta"] == beta]
+        for name in settings:
+            rs = [r for r in rows if r["case"] == c and r["setting"] == name]
             if not rs:
                 continue
             ok = [r for r in rs if r["works"]]
@@ -166,8 +174,8 @@ def report(rows: list[dict], settings: dict[str, float], seeds: int, iterations:
                 ]
             )
     out.append(table(header, body))
-    for name, beta in settings.items():
-        rs = [r for r in rows if r["beta"] == beta]
+    for name in settings:
+        rs = [r for r in rows if r["setting"] == name]
         bad = [r for r in rs if not r["works"]]
         ok = [r for r in rs if r["works"]]
         out.append(
@@ -185,6 +193,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="cells at once")
     p.add_argument("--cases", default=None, help="comma-separated case indices to run")
     p.add_argument("--out", type=Path, default=None, help="report path")
+    p.add_argument(
+        "--settings",
+        default=",".join(DEFAULT_SETTINGS),
+        help=f"comma-separated names from: {'; '.join(SETTINGS)}",
+    )
     args = p.parse_args(argv)
     seeds = args.seeds or (1 if args.quick else 5)
     iterations = args.iterations or (50 if args.quick else 500)
@@ -192,7 +205,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.cases:
         cases = tuple(cases[int(i)] for i in args.cases.split(","))
     out = args.out or (RESULTS / "trust.md")
-    cells = [(c, s, b, iterations) for c in cases for b in SETTINGS.values() for s in range(seeds)]
+    settings = [x.strip() for x in args.settings.split(",")]
+    unknown = [x for x in settings if x not in SETTINGS]
+    if unknown:
+        p.error(f"unknown settings {unknown}")
+    cells = [(c, s, name, iterations) for c in cases for name in settings for s in range(seeds)]
     # Longest cells first, so the pool's last cell is a short one.
     cells.sort(key=lambda x: -x[0].size * (10 if x[0].task != "mountaincar" else 1000))
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
@@ -200,17 +217,17 @@ def main(argv: list[str] | None = None) -> None:
         for r in pool.map(run_cell, cells):
             rows.append(r)
             print(
-                f"{label(r['case'])} seed {r['seed']} pessimism {r['beta']:g}: works "
+                f"{label(r['case'])} seed {r['seed']} {r['setting']}: works "
                 f"{r['works']}, return {r['return']:.1f}, Ĵ {r['j_hat']:.1f}, flagged "
                 f"{r['fit_flag'] or r['eval_flag']}, {r['fit_s']:.0f} s",
                 file=sys.stderr,
                 flush=True,
             )
-    rows.sort(key=lambda r: (cases.index(r["case"]), -r["beta"], r["seed"]))
+    rows.sort(key=lambda r: (cases.index(r["case"]), settings.index(r["setting"]), r["seed"]))
     write_report(
         out,
         "Trust: working controllers and honest warnings",
-        report(rows, SETTINGS, seeds, iterations),
+        report(rows, settings, seeds, iterations),
         threads=1,
     )
     print(f"wrote {out}")

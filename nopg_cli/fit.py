@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from typing import Any
 
@@ -75,10 +75,19 @@ class FitConfig:
     pessimism: float = 1.0  # β of ``nopg.support``: 0 is Eq. 34's model, 1 leaks fully
     support_bandwidth: tuple[float, ...] | None = None  # None: CV's action bandwidths
     # The policy's start: "bc" clones the demonstrated actions first, so a pessimistic
-    # model starts where the data support it (a random policy acts off the data nearly
-    # everywhere, where every row leaks and the gradient is 0); "auto": bc when pessimism > 0.
+    # model starts where the data support it (a random policy acts off keyboard-style
+    # demonstrations nearly everywhere, where every row leaks and the gradient is 0); "auto":
+    # with pessimism > 0, whichever of the two starts the pessimistic Ĵ rates higher (the
+    # clone of random, multimodal data is their mean action, which nobody took), else random.
     init: str = "auto"
     clone_steps: int = 300
+    rival: bool = False  # with pessimism: also fit Eq. 34's model (``run_fit``)
+    # The support kernel's action bandwidth is CV's times widening**support_widening: with
+    # CV's own (0), the 88-step Eq. 34 policies of 10 mountaincar demonstrations count as
+    # off the data and the pessimistic fit stays near the demonstrator (141 steps); with the
+    # full widening (1), a policy that stalls on the slope counts as supported (seed 3 of
+    # two demos: 496 steps). ½: 116 and 215 steps (benchmarks/results/trust.md).
+    support_widening: float = 0.5
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -218,14 +227,17 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
         h_a = ha_over
     else:
         h_a = np.maximum(h_a, action_floor(A, task_high - task_low))
-    # The support kernel: before the shaping and widening that serve the gradient.
-    h_support = _per_dim(cfg.support_bandwidth, A.shape[1], "--support-bandwidth")
-    if h_support is None:
-        h_support = h_a.copy()
     if ha_over is None:
         # The shape follows the task's bounds (what the actuators span), the widening below
         # the policy's range (which actions it can ask the model about).
         h_a = isotropic_actions(h_a, task_low, task_high)
+    # The support kernel: the transition kernel before the widening that serves the
+    # gradient. With CV's own per-dimension shape instead, data whose actions lie on a
+    # manifold (the appendix-B LQR: u₁ − u₂ fixed by the state) get h ≈ 0 across it, and
+    # even the behaviour's mean gain leaked on 22 % of its rows.
+    h_support = _per_dim(cfg.support_bandwidth, A.shape[1], "--support-bandwidth")
+    if h_support is None:
+        h_support = h_a.copy()
     sf = _per_dim(cfg.state_factor, dS, "--state-factor")
     if sf is not None:
         h_s = h_s * sf
@@ -240,6 +252,8 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
         At = torch.as_tensor(A, dtype=DTYPE)
         widening = action_widening(next_nb.log_psi, At[next_nb.idx], h_a, low, high, rng, cfg.rho)
         h_a = h_a * widening
+    if cfg.support_bandwidth is None:
+        h_support = h_support * widening**cfg.support_widening
     support = support_model(demos, task, cfg, h_s, h_support, gamma)
     model = build_model(
         torch.as_tensor(A, dtype=DTYPE),
@@ -285,7 +299,9 @@ def support_model(
         log_tau_start=log_tau_start,
         width=SUPPORT_WIDTH,
         beta=cfg.pessimism,
-        halt_value=halt_value(demos.rewards, gamma, can_end),
+        halt_value=halt_value(
+            demos.rewards, demos.terminated, list(demos.episode_slices()), gamma, can_end
+        ),
     )
 
 
@@ -404,18 +420,35 @@ class AscentGuard:
         return False
 
 
-def run_fit(
-    demos: Demos, task: Task, cfg: FitConfig, *, progress: bool = True
-) -> tuple[PolicyFile, FitState]:
-    """Fit a policy; Ctrl+C or a NaN stops early and keeps the last good policy."""
-    rng = np.random.default_rng(cfg.seed)
-    prep = prepare(demos, task, cfg, rng)
+def choose_start(up: Updater, demos: Demos, cfg: FitConfig) -> dict[str, float]:
+    """Set the policy's initial parameters (``FitConfig.init``); the Ĵ of each start tried."""
+    use_bc = cfg.init == "bc" or (cfg.init == "auto" and cfg.pessimism > 0)
+    if not use_bc:
+        return {}
+    tried = {}
+    if cfg.init == "auto":
+        tried["random"] = up.evaluate(up.model.next_nb.k, grad=False).j_hat
+        random_start = {kk: v.clone() for kk, v in up.net.state_dict().items()}
+    clone_actions(up.net, demos.observations, demos.actions, cfg.clone_steps, seed=cfg.seed)
+    if cfg.init == "auto":
+        tried["bc"] = up.evaluate(up.model.next_nb.k, grad=False).j_hat
+        if not tried["bc"] >= tried["random"]:  # NaN-safe: a NaN clone loses
+            up.net.load_state_dict(random_start)
+    up.restart(cfg.lr)
+    return tried
+
+
+def optimise(
+    prep: Prepared, demos: Demos, task: Task, cfg: FitConfig, progress: bool, desc: str
+) -> tuple[Updater, FitState, int, Evaluation, dict[str, Any]]:
+    """Adam on one model's Ĵ from ``choose_start``'s policy. Returns the updater (its net
+    holding the policy to keep), the loop's state, the final k, that policy's evaluation
+    (with its off-data share) and what it tried."""
     low, high = prep.action_low, prep.action_high
     net = make_policy(cfg.variant, demos.observations, low, high, cfg.seed)
-    if cfg.init == "bc" or (cfg.init == "auto" and cfg.pessimism > 0):
-        clone_actions(net, demos.observations, demos.actions, cfg.clone_steps, seed=cfg.seed)
     up = Updater(prep, net, cfg, demos.n)
-    bounds = {"initial": up.bound()}
+    info: dict[str, Any] = {"starts_tried": choose_start(up, demos, cfg)}
+    info["truncation_bound"] = {"initial": up.bound()}
     first = up.evaluate(up.model.next_nb.k, grad=False, rows=cfg.k is None)
     if cfg.k is None:
         assert first.rows is not None  # asked for above
@@ -427,9 +460,7 @@ def run_fit(
     good = {kk: v.clone() for kk, v in net.state_dict().items()}
     guard = AscentGuard(prep, demos, task, cfg.lr) if up.model.pessimistic else None
     # disable=None: a bar on a terminal, silence in logs and pipes (make demo, CI).
-    bar = tqdm(
-        range(cfg.iterations), disable=None if progress else True, desc="nopg fit", unit="it"
-    )
+    bar = tqdm(range(cfg.iterations), disable=None if progress else True, desc=desc, unit="it")
     try:
         for it in bar:
             recheck = cfg.k is None and cfg.recheck_every and (it + 1) % cfg.recheck_every == 0
@@ -464,9 +495,47 @@ def run_fit(
         final = up.evaluate(k, grad=False, support=True)
     if guard is not None:
         state.backtracks = guard.backtracks
+    return up, state, k, final, info
+
+
+def run_fit(
+    demos: Demos, task: Task, cfg: FitConfig, *, progress: bool = True
+) -> tuple[PolicyFile, FitState]:
+    """Fit a policy; Ctrl+C or a NaN stops early and keeps the last good policy.
+
+    With pessimism > 0 and ``cfg.rival``, Eq. 34's model is fitted too, from its own random
+    start, and its policy is kept instead when the *pessimistic* model rates it higher: the
+    optimistic model explores further from the data, the pessimistic one judges.
+    """
+    rng = np.random.default_rng(cfg.seed)
+    prep = prepare(demos, task, cfg, rng)
+    low, high = prep.action_low, prep.action_high
+    desc = "nopg fit" if cfg.pessimism == 0 or not cfg.rival else "nopg fit, pessimistic"
+    up, state, k, final, info = optimise(prep, demos, task, cfg, progress, desc)
+    net = up.net
+    info["chosen"] = "pessimistic" if prep.model.pessimistic else "eq34"
+    if prep.model.pessimistic and cfg.rival and state.stop_reason is None:
+        sup0 = replace(prep.support, beta=0.0)
+        prep0 = replace(prep, model=replace(prep.model, support=sup0), support=sup0)
+        cfg0 = replace(cfg, pessimism=0.0)
+        up0, state0, *_ = optimise(prep0, demos, task, cfg0, progress, "nopg fit, Eq. 34 rival")
+        own = {kk: v.clone() for kk, v in net.state_dict().items()}
+        net.load_state_dict(up0.net.state_dict())
+        rival = up.evaluate(k, grad=False, support=True)
+        info["rival_j_hat"] = rival.j_hat
+        info["own_j_hat"] = final.j_hat
+        if state0.stop_reason is None and rival.j_hat > final.j_hat:
+            final, info["chosen"] = rival, "eq34"
+            state.history += [{**h, "rival": 1.0} for h in state0.history]
+        else:
+            net.load_state_dict(own)
+        if state0.stop_reason == "interrupted":
+            state.stop_reason = "interrupted"
+    bounds = info.pop("truncation_bound")
     bounds["final"] = up.bound()
     net.to("cpu")
     meta = _metadata(demos, task, cfg, prep, k, state, final.j_hat, low, high)
+    meta["selection"] = info  # starts tried, and which fit's policy was kept, with Ĵs
     meta["truncation_bound"] = bounds
     meta["support"] = support_metadata(prep.support, final.off_data)
     can_end = task.can_end or bool(demos.terminated.any())
@@ -497,7 +566,7 @@ def run_fit(
 
 
 OFF_DATA_WARNING = 0.10
-WORST_TOLERANCE = 0.02  # of the span between the worst and the best return the data allow
+WORST_TOLERANCE = 0.01  # of the span between the worst and the best return the data allow
 
 
 def off_data_warning(off: float) -> str:

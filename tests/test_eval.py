@@ -147,3 +147,47 @@ def test_thin_measures_flag_points_outside_the_data():
     assert thin_mass(mu, np.concatenate([inside, outside]), support[:200], h) == pytest.approx(
         0.5, abs=0.05
     )
+
+
+def test_preview_recomputes_the_fits_off_data_share(mc_policy):
+    """eval's safety preview reads the support measure from the file and gets the fit's own
+    off-data share back, without the demonstrations."""
+    from nopg_cli.evaluate import support_off_data
+
+    _, pf, _ = mc_policy
+    stored = pf.metadata["support"]["off_data"]
+    assert stored is not None
+    assert support_off_data(pf) == pytest.approx(stored, abs=1e-6)
+
+
+def test_preview_flags_a_policy_that_acts_unlike_the_demonstrations(mc_policy):
+    """A network pushed to output +1 everywhere acts where the demonstrator coasted or
+    pushed left: the preview's off-data share rises well above the fitted policy's."""
+    from nopg_cli.evaluate import support_off_data
+    from nopg_cli.policy import PolicyFile
+
+    _, pf, _ = mc_policy
+    net = type(pf.net)(2, 1, np.array([-1.0]), np.array([1.0]), np.zeros(2), np.ones(2), False)
+    net = net.double()
+    net.load_state_dict(pf.net.state_dict())
+    with torch.no_grad():
+        net.mean_head.bias.fill_(20.0)  # tanh saturates: a = +1 in every state
+    pushing = PolicyFile(net=net, metadata=pf.metadata, model=pf.model)
+    assert support_off_data(pushing) > support_off_data(pf) + 0.05
+
+
+@pytest.mark.parametrize("claimed, warned", [("top", True), ("rollouts", False)])
+def test_eval_warns_when_the_model_overrates_the_policy(mc_policy, tmp_path, cli, claimed, warned):
+    """The same policy, its file claiming either the best return the data allow or what its
+    rollouts earn: only the first is called overrated."""
+    from nopg_cli.policy import PolicyFile
+
+    _, pf, task = mc_policy
+    data = build_eval_data(pf, task, episodes=3, seed=0)
+    meta = dict(pf.metadata)
+    top = meta["support"]["top_value"]
+    meta["j_hat"] = top if claimed == "top" else data.summary["discounted_mean"]
+    path = save_policy(tmp_path / f"{claimed}.pt", PolicyFile(pf.net, meta, pf.model))
+    r = cli("eval", path, "--episodes", "3")
+    assert r.exit_code == 0, r.output
+    assert ("overrates this policy" in r.output) == warned

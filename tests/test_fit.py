@@ -83,9 +83,12 @@ def test_interrupt_keeps_the_policy_so_far(tmp_path, monkeypatch):
     real = fit_mod.evaluate
 
     def flaky(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 6:
-            raise KeyboardInterrupt
+        # Count the updates' evaluations only (the ones with a gradient): the start's choice
+        # and the k* pass come first and evaluate without one.
+        if torch.is_grad_enabled():
+            calls["n"] += 1
+            if calls["n"] == 5:
+                raise KeyboardInterrupt
         return real(*args, **kwargs)
 
     monkeypatch.setattr(fit_mod, "evaluate", flaky)
@@ -103,8 +106,8 @@ def test_nan_stops_with_last_good_policy(tmp_path, monkeypatch):
     calls = {"n": 0}
 
     def poisoned(model, act_next, act_mu0, k, warm=None, precond=None, **kw):
-        calls["n"] += 1
-        if calls["n"] == 5:
+        calls["n"] += torch.is_grad_enabled()  # the updates' evaluations, as above
+        if calls["n"] == 4 and torch.is_grad_enabled():
             act_next = act_next * float("nan")
         return real(model, act_next, act_mu0, k, warm, precond, **kw)
 
@@ -278,8 +281,8 @@ def test_cli_fit_warns_when_data_cannot_rank_policies(tmp_path, cli):
     cli("record", "mountaincar", "--source", "script", "--episodes", "2", "--out", good)
     assert load_demos(good).terminated.any()
     r = cli("fit", good, "--iterations", "2", "--out", out2, "--quiet")
-    assert r.exit_code == 0 and "warning" not in r.stderr
-    assert load_policy(out2).metadata["warnings"] == []
+    assert r.exit_code == 0 and "nothing to learn" not in r.stderr
+    assert not any("nothing to learn" in w for w in load_policy(out2).metadata["warnings"])
 
 
 def test_cli_fit_refuses_mixed_tasks(tmp_path, cli):
@@ -351,3 +354,81 @@ def test_package_shortens_openmp_spinning_unless_the_user_chose(env, expected):
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == str(expected)
+
+
+def test_zero_pessimism_fit_ignores_the_support_measure(tmp_path):
+    """β = 0 is Eq. 34's model: whatever the support kernel, the fit is the same bit for bit
+    (and starts from the random policy, as before the pessimistic model existed)."""
+    demos, task = grid_demos(tmp_path)
+    runs = [
+        run_fit(
+            demos, task, FitConfig(iterations=5, pessimism=0.0, support_bandwidth=b), progress=False
+        )
+        for b in (None, (5.0,))
+    ]
+    (a, sa), (b, sb) = runs
+    assert [h["j_hat"] for h in sa.history] == [h["j_hat"] for h in sb.history]
+    assert torch.equal(a.net.mean_head.weight, b.net.mean_head.weight)
+    assert a.metadata["selection"]["starts_tried"] == {}
+
+
+def test_ascent_guard_restores_the_best_policy_and_halves_the_step(tmp_path):
+    from dataclasses import replace as dc_replace
+
+    from nopg_cli.fit import AscentGuard, prepare
+
+    demos, task = grid_demos(tmp_path)
+    prep = prepare(demos, task, FitConfig(), np.random.default_rng(0))
+    prep = dc_replace(prep, support=dc_replace(prep.support, halt_value=-100.0))
+    guard = AscentGuard(prep, demos, task, lr=0.01)
+    net = torch.nn.Linear(1, 1)
+
+    class Up:
+        lrs: list[float] = []
+
+        def restart(self, lr):
+            self.lrs.append(lr)
+
+    up = Up()
+    with torch.no_grad():
+        net.weight.fill_(1.0)
+    assert guard.accept(-50.0, net, up)  # the best so far
+    with torch.no_grad():
+        net.weight.fill_(2.0)
+    assert guard.accept(-50.0 - 0.5 * guard.tol, net, up)  # a small dip: step on
+    assert not guard.accept(-50.0 - 2 * guard.tol, net, up)  # a cliff: back to the best
+    assert float(net.weight) == 1.0 and up.lrs == [0.005] and guard.backtracks == 1
+
+
+def test_keyboard_actions_keep_a_bandwidth_that_interpolates_them(tmp_path, make_demos):
+    """Arrow-key actions (−1, 0, +1 exactly): CV alone would collapse h_a to ~0.008."""
+    from nopg_cli.fit import prepare
+
+    task = get_task("mountaincar")
+    d = make_demos((60, 60, 60))
+    keys = np.random.default_rng(0).choice([-1.0, 0.0, 1.0], size=(d.n, 1))
+    arrays = {**d.arrays(), "actions": keys}
+    prep = prepare(
+        type(d)(**arrays, metadata=d.metadata), task, FitConfig(), np.random.default_rng(0)
+    )
+    assert prep.h_a[0] >= 0.25 and float(prep.support.h[0]) >= 0.25
+
+
+@pytest.mark.slow
+def test_pessimistic_fit_does_not_stall_where_eq34_does():
+    """Two scripted mountaincar demonstrations whose Eq. 34 policy stalls on the slope
+    (benchmarks/trust.py, seed 3): the default pessimistic fit reaches the flag, and the
+    stalled Eq. 34 policy is flagged by eval as overrated."""
+    from benchmarks.common import record
+    from nopg_cli.evaluate import build_eval_data
+
+    task = get_task("mountaincar")
+    demos = record(task, "script", 3, noise=task.noise_std, episodes=2)
+    results = {}
+    for beta in (1.0, 0.0):
+        pf, _ = run_fit(demos, task, FitConfig(seed=3, pessimism=beta), progress=False)
+        results[beta] = build_eval_data(pf, task, episodes=10, seed=0)
+    assert all(e.success for e in results[1.0].episodes)
+    stalled = results[0.0]
+    assert not any(e.success for e in stalled.episodes)
+    assert stalled.summary["overrated_by"] is not None

@@ -46,7 +46,11 @@ def test_nopg_d_gradient_points_like_the_true_one(tmp_path, monkeypatch, seed):
     monkeypatch.setattr(lqr_task, "K_INIT", K_BEHAVIOUR)
     demos, task = lqr_demos(tmp_path, seed)
     assert demos.n == 3000
-    prep = prepare(demos, task, FitConfig(k=5, mc_mu0=1), np.random.default_rng(seed))
+    # The thesis' estimator (Eq. 34's model): the pessimistic one adds the pull back into the
+    # data's support, which on these data is dominated by their edge (a trajectory whose
+    # gain diverged makes V_halt −3552 against q ≈ −1), and so no longer estimates this.
+    cfg = FitConfig(k=5, mc_mu0=1, pessimism=0.0)
+    prep = prepare(demos, task, cfg, np.random.default_rng(seed))
     assert prep.gamma == 0.9
     gains = torch.tensor(np.diag(K_BEHAVIOUR).copy(), requires_grad=True)
     act_next = (prep.next_states * gains).unsqueeze(1)

@@ -174,6 +174,17 @@ def test_action_floor_bridges_keyboard_levels_only():
 
 
 def test_halt_value_is_the_worst_outcome():
-    assert halt_value(np.array([-1.0, -1.0]), 0.99, can_end=True) == pytest.approx(-100.0)
-    assert halt_value(np.array([0.97, 1.0]), 0.99, can_end=True) == 0.0
-    assert halt_value(np.array([0.97, 1.0]), 0.99, can_end=False) == pytest.approx(97.0)
+    one = [slice(0, 3)]
+    steps = np.array([-1.0, -1.0, -1.0])
+    cut, ended = np.array([False, False, False]), np.array([False, False, True])
+    # Cut episodes hold their last reward forever: −1 a step is −1/(1 − γ).
+    assert halt_value(steps, cut, one, 0.99, can_end=True) == pytest.approx(-100.0)
+    assert halt_value(steps, ended, one, 0.5, can_end=False) == pytest.approx(-1.75)
+    alive = np.array([0.97, 1.0, 0.98])
+    assert halt_value(alive, cut, one, 0.99, can_end=True) == 0.0
+    # Returns-to-go 98.01, 98.02 and 98 (= 0.98 held): the least of them.
+    assert halt_value(alive, cut, one, 0.99, can_end=False) == pytest.approx(98.0)
+    # The worst episode decides, wherever it stands.
+    two = [slice(0, 3), slice(3, 6)]
+    both = np.concatenate([alive, steps])
+    assert halt_value(both, np.r_[cut, ended], two, 0.5, can_end=False) == pytest.approx(-1.75)

@@ -118,12 +118,30 @@ def reference_log_tau(
     )
 
 
-def halt_value(rewards: np.ndarray, gamma: float, can_end: bool) -> float:
-    """V_halt: the worst return the data allow, r_min/(1 − γ), or 0 — an episode that
-    ends, with nothing more to earn — where that is worse (rewards > 0) and the task or
-    the data have episodes that end."""
-    worst = float(np.min(rewards)) / (1.0 - gamma)
-    return min(worst, 0.0) if can_end else worst
+def halt_value(
+    rewards: np.ndarray, terminated: np.ndarray, episodes: list[slice], gamma: float, can_end: bool
+) -> float:
+    """V_halt: the worst discounted return-to-go the data show, or 0 — an episode that ends,
+    with nothing more to earn — where that is worse (rewards > 0) and the task or the data
+    have episodes that end.
+
+    Returns-to-go run backwards through each episode from its last reward, held forever
+    where the episode was cut rather than ended (so −1 a step gives −1/(1 − γ) = −100).
+    Not r_min/(1 − γ): one extreme reward — the appendix-B LQR's −355 at its widest start
+    — would make every leak cost 10× the worst return any demonstration had, and its
+    gradient would swamp the model's own. rewards, terminated: (n,); episodes: their slices.
+    """
+    worst = np.inf
+    for sl in episodes:
+        r, ended = rewards[sl], bool(terminated[sl][-1])
+        g = float(r[-1]) if ended else float(r[-1]) / (1.0 - gamma)
+        worst = min(worst, g)
+        for x in r[-2::-1]:
+            g = float(x) + gamma * g
+            worst = min(worst, g)
+    if not np.isfinite(worst):
+        worst = float(np.min(rewards)) / (1.0 - gamma)
+    return min(float(worst), 0.0) if can_end else float(worst)
 
 
 def action_floor(actions: np.ndarray, span: np.ndarray, max_levels: int = 12) -> np.ndarray:
