@@ -6,11 +6,8 @@ so a better NOPG return means NOPG improved on its data rather than copying it.
 
 from __future__ import annotations
 
-import numpy as np
-import torch
-
 from nopg_cli.demos import Demos
-from nopg_cli.policy import PolicyNet, make_policy
+from nopg_cli.policy import PolicyNet, clone_actions, make_policy
 from nopg_cli.tasks import Task
 
 
@@ -20,12 +17,7 @@ def behaviour_cloning(
     """A deterministic policy trained full-batch with Adam on ‖π(s) − a‖² over the demos."""
     low, high = task.action_bounds()
     net = make_policy("d", demos.observations, low, high, seed)
-    obs = torch.as_tensor(demos.observations, dtype=torch.float64)
-    act = torch.as_tensor(np.clip(demos.actions, low, high), dtype=torch.float64)
-    opt = torch.optim.Adam(net.parameters(), lr=lr)
-    for _ in range(epochs):
-        opt.zero_grad()
-        loss = ((net(obs) - act) ** 2).mean()
-        loss.backward()
-        opt.step()
-    return net.eval()
+    clone = clone_actions(
+        net, demos.observations, demos.actions, epochs, lr=lr, max_points=demos.n, seed=seed
+    )
+    return clone.eval()

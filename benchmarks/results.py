@@ -24,6 +24,12 @@ SECTIONS = (
     ("mountaincar", "5. MountainCar, suboptimal demonstrations (Fig. 11, 13)"),
     ("speed", "6. Speed and scale (NOPG-D)"),
     ("speed_s", "7. Speed and scale (NOPG-S)"),
+    ("trust", "8. Trust: working controllers and honest warnings (the default model)"),
+    (
+        "trust_candidate_a",
+        "9. Trust, a dropped candidate: cloned start, CV's support kernel, "
+        "V_halt = r_min/(1 − γ) (the defaults at commit 5f6b30f)",
+    ),
 )
 
 

@@ -23,6 +23,7 @@ import argparse
 import os
 import sys
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -94,12 +95,14 @@ def run_cell(args: tuple[Case, int, str, int]) -> dict:
     fit_s = time.perf_counter() - t0
     data = build_eval_data(pf, task, episodes=task.eval_episodes, seed=0)
     s = data.summary
-    eval_flags = [
-        s.get("overrated_by") is not None,
-        s.get("failed_episodes") is not None,
-        float(s.get("thin_mass") or 0.0) > THIN,
-        float(s.get("rollout_thin") or 0.0) > THIN,
-    ]
+    eval_flags = {
+        "overrated": s.get("overrated_by") is not None,
+        "failed episodes": s.get("failed_episodes") is not None,
+        "off-data visits": float(s.get("thin_mass") or 0.0) > THIN,
+        # eval prints this one only beside a failure or an overrated Ĵ (``report``).
+        "thin rollout states": float(s.get("rollout_thin") or 0.0) > THIN
+        and (s.get("overrated_by") is not None or s.get("failed_episodes") is not None),
+    }
     return {
         "case": case,
         "seed": seed,
@@ -113,7 +116,9 @@ def run_cell(args: tuple[Case, int, str, int]) -> dict:
         "discounted": float(s["discounted_mean"]),
         "off_data": float(pf.metadata["support"]["off_data"] or 0.0),
         "fit_flag": bool(pf.metadata["warnings"]),
-        "eval_flag": any(eval_flags),
+        "eval_flag": any(eval_flags.values()),
+        "eval_flags": [k for k, v in eval_flags.items() if v],
+        "fit_flags": list(pf.metadata["warnings"]),
         "fit_s": fit_s,
     }
 
@@ -178,9 +183,13 @@ def report(rows: list[dict], settings: list[str], seeds: int, iterations: int) -
         rs = [r for r in rows if r["setting"] == name]
         bad = [r for r in rs if not r["works"]]
         ok = [r for r in rs if r["works"]]
+        why = Counter(w for r in ok for w in r.get("eval_flags", []))
+        why.update(w.split(":")[0].split(",")[0][:48] for r in ok for w in r.get("fit_flags", []))
+        reasons = "; ".join(f"{w} ({c})" for w, c in why.most_common()) or "none"
         out.append(
             f"**{name}**, all cells: {len(ok)}/{len(rs)} work; failing policies flagged "
-            f"(by fit / by fit or eval) {flagged(bad)}, working ones {flagged(ok)}."
+            f"(by fit / by fit or eval) {flagged(bad)}, working ones {flagged(ok)}. "
+            f"What flagged working ones: {reasons}."
         )
     return "\n\n".join(out)
 

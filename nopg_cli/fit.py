@@ -197,8 +197,15 @@ class Prepared:
     support: Support
 
 
-def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) -> Prepared:
-    """Bandwidths, μ₀ draws and the state neighbourhoods (Algorithm 1's inputs)."""
+def prepare(
+    demos: Demos,
+    task: Task,
+    cfg: FitConfig,
+    rng: np.random.Generator,
+    mu0: np.ndarray | None = None,
+) -> Prepared:
+    """Bandwidths, μ₀ draws (unless given, (N0, dS)) and the state neighbourhoods
+    (Algorithm 1's inputs)."""
     S, A = demos.observations, demos.actions
     if demos.n < 2:
         raise NopgError(
@@ -241,7 +248,8 @@ def prepare(demos: Demos, task: Task, cfg: FitConfig, rng: np.random.Generator) 
     sf = _per_dim(cfg.state_factor, dS, "--state-factor")
     if sf is not None:
         h_s = h_s * sf
-    mu0 = task.sample_mu0(rng, cfg.mc_mu0)
+    if mu0 is None:
+        mu0 = task.sample_mu0(rng, cfg.mc_mu0)
     next_nb = state_neighbours(S, demos.next_observations, h_s, cfg.candidates, DTYPE)
     mu0_nb = state_neighbours(S, mu0, h_s, cfg.candidates, DTYPE)
     af = _per_dim(cfg.action_factor, A.shape[1], "--action-factor")
@@ -550,6 +558,16 @@ def run_fit(
             f"return the data allow ({worst:.4g}): it found no policy that does better on "
             "these data (record demonstrations that reach the goal from more states)"
         )
+    if prep.model.pessimistic and math.isfinite(final.j_hat):
+        alt = bandwidth_sensitivity(demos, task, cfg, prep, net, k)
+        meta["support"]["j_hat_state_bandwidth"] = alt
+        drop = final.j_hat - min(alt.values())
+        if drop > SENSITIVITY_WARNING * span:
+            meta["warnings"].append(
+                f"J_hat rests on the state bandwidth: {final.j_hat:.4g}, but "
+                f"{min(alt.values()):.4g} with it ×{min(alt, key=lambda f: alt[f])}; the data do "
+                "not pin this policy's return down (record where the policy goes; nopg eval --png)"
+            )
     snapshot = {
         "support_states": torch.as_tensor(demos.observations, dtype=DTYPE),
         "support_actions": torch.as_tensor(demos.actions, dtype=DTYPE),
@@ -575,6 +593,35 @@ def off_data_warning(off: float) -> str:
         "demonstration acted alike, so J_hat is a guess there; record demonstrations where "
         "the policy goes (nopg eval --png shows where)"
     )
+
+
+SENSITIVITY_FACTORS = (0.7, 1.4)
+SENSITIVITY_WARNING = 0.2  # of the span between the worst and the best return
+
+
+def bandwidth_sensitivity(
+    demos: Demos, task: Task, cfg: FitConfig, prep: Prepared, net: PolicyNet, k: int
+) -> dict[str, float]:
+    """The fitted policy's pessimistic Ĵ under models whose state bandwidths are
+    ``SENSITIVITY_FACTORS`` × the fit's (action and support kernels kept): a two-member
+    bandwidth ensemble, as a check rather than an objective. Where the kernel's reach
+    carries the model between sparse data (1000 random pendulum samples: Ĵ −178 at ×1,
+    −437 at ×0.7, a rollout earns −3752), Ĵ falls when the reach shrinks; where the data
+    decide (mountaincar demonstrations) it moves by a few per cent of the span."""
+    out = {}
+    for f in SENSITIVITY_FACTORS:
+        alt = replace(
+            cfg,
+            state_bandwidth=tuple(float(x) for x in prep.h_s * f),
+            state_factor=None,
+            action_bandwidth=tuple(float(x) for x in prep.h_a),
+            action_factor=None,
+            support_bandwidth=tuple(float(x) for x in prep.support.h),
+        )
+        p = prepare(demos, task, alt, np.random.default_rng(cfg.seed), prep.mu0_states.numpy())
+        up = Updater(p, net, alt, demos.n)
+        out[f"{f:g}"] = up.evaluate(min(k, up.model.next_nb.k), grad=False).j_hat
+    return out
 
 
 def best_value(rewards: np.ndarray, gamma: float, can_end: bool) -> float:

@@ -127,9 +127,13 @@ def eval_summary(name: str, summary: dict[str, float | str | None]) -> str:
             "model; record demonstrations where the policy goes (nopg eval --png shows where) "
             "and fit again"
         )
-    if visited is not None and float(visited) > THIN_WARNING:
+    # Thin rollout states alone are no fault: a policy better than its demonstrator goes
+    # where they never went (benchmarks/trust.py: the only warning on 8 of 31 working
+    # policies). Next to a failure or an overrated J_hat they say where to record more.
+    troubled = failed is not None or over is not None
+    if visited is not None and float(visited) > THIN_WARNING and troubled:
         out += (
             f"\nwarning: {100 * float(visited):.0f}% of the states the rollouts visited lie "
-            "where the demonstrations are thin"
+            "where the demonstrations are thin: record there"
         )
     return out

@@ -432,3 +432,23 @@ def test_pessimistic_fit_does_not_stall_where_eq34_does():
     stalled = results[0.0]
     assert not any(e.success for e in stalled.episodes)
     assert stalled.summary["overrated_by"] is not None
+
+
+def test_pessimistic_fit_reports_its_bandwidth_sensitivity(tmp_path, monkeypatch):
+    """The fitted policy is re-rated with narrower and wider state kernels; the unchanged
+    kernel reproduces the fit's own Ĵ, so the check compares like with like."""
+    import nopg_cli.fit as fit_mod
+
+    demos, task = grid_demos(tmp_path)
+    cfg = FitConfig(iterations=3)
+    pf, _ = run_fit(demos, task, cfg, progress=False)
+    alt = pf.metadata["support"]["j_hat_state_bandwidth"]
+    assert set(alt) == {"0.7", "1.4"} and all(np.isfinite(list(alt.values())))
+    assert len(set(alt.values())) == 2  # the kernel's reach does change Ĵ
+    monkeypatch.setattr(fit_mod, "SENSITIVITY_FACTORS", (1.0,))
+    again, _ = run_fit(demos, task, cfg, progress=False)
+    assert again.metadata["support"]["j_hat_state_bandwidth"]["1"] == pytest.approx(
+        again.metadata["j_hat"], rel=1e-9
+    )
+    eq34, _ = run_fit(demos, task, FitConfig(iterations=3, pessimism=0.0), progress=False)
+    assert "j_hat_state_bandwidth" not in eq34.metadata["support"]

@@ -454,10 +454,10 @@ def evaluate(
             with torch.no_grad():
                 pull_s = stochastic_pull(model, draws, vals, pos, mass, act_next, qk, mut)
                 if keep is not None and lk is not None:
-                    pq = (vals * qk).sum(1)
+                    pq_t = (vals * qk).sum(1)
                     mu_t = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
-                    w = model.gamma * mu_t * (pq - halt_value)
-                    pull_s = pull_s - w[:, None, None] * lk.grad
+                    w_t = model.gamma * mu_t * (pq_t - halt_value)
+                    pull_s = pull_s - w_t[:, None, None] * lk.grad
             tilt = (pull_s * act_next).sum()
             surrogate = surrogate + (tilt - tilt.detach())
     off = None
