@@ -41,6 +41,7 @@ from nopg_cli.demos import Demos
 from nopg_cli.envs.lqr import GAMMA, X0, A, B, Q, R, lqr_return, lqr_return_torch
 from nopg_cli.fit import DTYPE, FitConfig, Prepared, prepare
 from nopg_cli.nopg.objective import evaluate
+from nopg_cli.nopg.variants import VARIANTS
 from nopg_cli.tasks import get_task
 
 K_BEHAVIOUR = np.diag([-6.0, -3.0])  # the stabilising K_b of tests/test_lqr_gradient.py
@@ -180,7 +181,8 @@ def nopg_gradient(data: Dataset, gains: torch.Tensor, k: int) -> torch.Tensor:
     if data.eta_next is not None and data.eta0 is not None:
         act_next = act_next + SIGMA * data.eta_next
         act_mu0 = act_mu0 + SIGMA * data.eta0
-    ev = evaluate(prep.model, act_next, act_mu0, k=k)
+    stochastic = data.eta_next is not None
+    ev = evaluate(prep.model, VARIANTS["s" if stochastic else "d"], act_next, act_mu0, k=k)
     (g,) = torch.autograd.grad(ev.surrogate, gains)
     return g
 

@@ -28,6 +28,7 @@ from nopg_cli.nopg.support import (
     halt_value,
     reference_log_tau,
 )
+from nopg_cli.nopg.variants import variant
 from nopg_cli.policy import PolicyFile, PolicyNet, clone_actions, make_policy
 from nopg_cli.tasks import Task
 
@@ -92,8 +93,7 @@ class FitConfig:
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
             raise NopgError(f"precision must be one of {', '.join(PRECISIONS)}")
-        if self.variant not in ("d", "s"):
-            raise NopgError(f"variant must be 'd' or 's', not {self.variant!r}")
+        variant(self.variant)  # refuses an unknown name
         if self.iterations < 0 or self.lr <= 0:
             raise NopgError("iterations must be ≥ 0 and lr > 0")
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:
@@ -317,7 +317,7 @@ class Draws:
     """Seeded reparameterisation noise η for NOPG-S (fresh each update), none for NOPG-D."""
 
     def __init__(self, cfg: FitConfig, n: int, n0: int, dA: int) -> None:
-        self.z = cfg.mc_policy if cfg.variant == "s" else 0
+        self.z = cfg.mc_policy if variant(cfg.variant).stochastic else 0
         self.shapes = ((n, self.z, dA), (n0, self.z, dA))
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)
 
@@ -343,6 +343,7 @@ class Updater:
         self.net = net.to(self.device)
         self.next_states = prep.next_states.to(self.device)
         self.mu0_states = prep.mu0_states.to(self.device)
+        self.variant = variant(cfg.variant)  # chosen once: NOPG-D or NOPG-S
         self.draws = Draws(cfg, n, len(prep.mu0_states), len(prep.action_low))
         self.opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
         self.precond = SkeletonILU()
@@ -355,6 +356,7 @@ class Updater:
         with torch.set_grad_enabled(grad):
             return evaluate(
                 self.model,
+                self.variant,
                 self.net.draws(self.next_states, eta_next),
                 self.net.draws(self.mu0_states, eta0),
                 k,

@@ -19,6 +19,7 @@ from nopg_cli.demos import from_episodes
 from nopg_cli.envs.lqr import lqr_return_torch
 from nopg_cli.fit import FitConfig, prepare
 from nopg_cli.nopg.objective import evaluate
+from nopg_cli.nopg.variants import VARIANTS
 from nopg_cli.record.headless import record_script
 from nopg_cli.record.session import Session
 from nopg_cli.tasks import get_task
@@ -55,7 +56,7 @@ def test_nopg_d_gradient_points_like_the_true_one(tmp_path, monkeypatch, seed):
     gains = torch.tensor(np.diag(K_BEHAVIOUR).copy(), requires_grad=True)
     act_next = (prep.next_states * gains).unsqueeze(1)
     act_mu0 = (prep.mu0_states * gains).unsqueeze(1)
-    ev = evaluate(prep.model, act_next, act_mu0, k=5)
+    ev = evaluate(prep.model, VARIANTS["d"], act_next, act_mu0, k=5)
     (g_nopg,) = torch.autograd.grad(ev.surrogate, gains)
 
     true_gains = gains.detach().clone().requires_grad_(True)

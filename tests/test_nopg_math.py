@@ -22,6 +22,7 @@ from nopg_cli.nopg.objective import (
 )
 from nopg_cli.nopg.solve import transition_matrix
 from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k, top_k
+from nopg_cli.nopg.variants import VARIANTS
 from nopg_cli.policy import make_policy
 
 F64 = torch.float64
@@ -109,7 +110,7 @@ def test_sparse_model_equals_dense_loop(variant):
     with torch.no_grad():
         act_next = net.draws(torch.as_tensor(S2), None)
         act0 = net.draws(torch.as_tensor(mu0), None)
-        ev = evaluate(model, act_next, act0, k=n)
+        ev = evaluate(model, VARIANTS[variant], act_next, act0, k=n)
         vals, cols = sparse_rows(model, act_next, n)  # the path evaluate takes
     P = transition_matrix(vals.numpy(), cols.numpy(), n).toarray()
 
@@ -152,6 +153,7 @@ def test_gradient_matches_finite_differences(variant):
         with torch.no_grad():
             return evaluate(
                 model,
+                VARIANTS[variant],
                 net.draws(torch.as_tensor(S2), eta_next),
                 net.draws(torch.as_tensor(mu0), eta0),
                 k,
@@ -160,7 +162,11 @@ def test_gradient_matches_finite_differences(variant):
     theta = torch.nn.utils.parameters_to_vector(params).detach().clone()
     torch.nn.utils.vector_to_parameters(theta, params)
     ev = evaluate(
-        model, net.draws(torch.as_tensor(S2), eta_next), net.draws(torch.as_tensor(mu0), eta0), k
+        model,
+        VARIANTS[variant],
+        net.draws(torch.as_tensor(S2), eta_next),
+        net.draws(torch.as_tensor(mu0), eta0),
+        k,
     )
     grad = torch.autograd.grad(ev.surrogate, params)
     g = torch.cat([x.reshape(-1) for x in grad])
@@ -235,7 +241,7 @@ def test_closed_form_gradient_equals_autograd_through_rows(variant, dtype, da):
     eta_next = torch.randn((40, z, da), generator=gen, dtype=F64) if variant == "s" else None
     eta0 = torch.randn((3, z, da), generator=gen, dtype=F64) if variant == "s" else None
     k = 9
-    ev = evaluate(model, net.draws(next_s, eta_next), net.draws(mu0_s, eta0), k)
+    ev = evaluate(model, VARIANTS[variant], net.draws(next_s, eta_next), net.draws(mu0_s, eta0), k)
     fast = torch.autograd.grad(ev.surrogate, params)
     # Reference: the same surrogate with the rows in the autograd graph.
     vals, cols = sparse_rows(model, net.draws(next_s, eta_next).to(dtype), k)

@@ -12,8 +12,11 @@ import torch
 
 from nopg_cli.nopg.objective import evaluate
 from nopg_cli.nopg.support import Support, action_floor, halt_value
+from nopg_cli.nopg.variants import VARIANTS
 from nopg_cli.policy import make_policy
 from tests.test_nopg_math import F64, gauss_pdf, setup_model, tiny_data
+
+D = VARIANTS["d"]
 
 
 def naive_pessimistic(S, A, R, S2, T, mu0, h_s, h_a, sup, gamma, policy_np):
@@ -71,7 +74,7 @@ def test_pessimistic_model_equals_dense_loop():
     n = len(S)
     with torch.no_grad():
         ev = evaluate(
-            model, net.draws(torch.as_tensor(S2), None), net.draws(torch.as_tensor(mu0), None), n
+            model, D, net.draws(torch.as_tensor(S2), None), net.draws(torch.as_tensor(mu0), None), n
         )
 
     def policy_np(s):
@@ -100,9 +103,11 @@ def test_pessimistic_gradient_matches_finite_differences(variant, da):
 
     def j_hat():
         with torch.no_grad():
-            return evaluate(model, net.draws(S2, eta), net.draws(mu0, eta0), n).j_hat
+            return evaluate(
+                model, VARIANTS[variant], net.draws(S2, eta), net.draws(mu0, eta0), n
+            ).j_hat
 
-    ev = evaluate(model, net.draws(S2, eta), net.draws(mu0, eta0), n)
+    ev = evaluate(model, VARIANTS[variant], net.draws(S2, eta), net.draws(mu0, eta0), n)
     params = list(net.parameters())
     grads = torch.autograd.grad(ev.surrogate, params)
     rng = np.random.default_rng(0)
@@ -133,7 +138,7 @@ def test_zero_pessimism_is_eq34_bit_for_bit(variant):
     eta0 = torch.randn((3, 3, 1), generator=gen, dtype=F64) if variant == "s" else None
     out = []
     for m in (model, plain):
-        ev = evaluate(m, net.draws(S2, eta), net.draws(mu0, eta0), 9)
+        ev = evaluate(m, VARIANTS[variant], net.draws(S2, eta), net.draws(mu0, eta0), 9)
         out.append((ev, torch.autograd.grad(ev.surrogate, list(net.parameters()))))
     (a, ga), (b, gb) = out
     assert a.j_hat == b.j_hat
@@ -150,9 +155,9 @@ def test_off_data_actions_are_rated_down_and_reported():
     n = len(S)
     far = torch.full((n, 1, 1), 25.0, dtype=F64)  # the data's actions lie in [−1, 1]
     far0 = torch.full((len(mu0), 1, 1), 25.0, dtype=F64)
-    pess = evaluate(model, far, far0, n)
+    pess = evaluate(model, D, far, far0, n)
     plain = evaluate(
-        replace(model, support=replace(model.support, beta=0.0)), far, far0, n, with_support=True
+        replace(model, support=replace(model.support, beta=0.0)), D, far, far0, n, with_support=True
     )
     assert pess.j_hat == pytest.approx(model.support.halt_value)
     assert pess.off_data == pytest.approx(1.0)
@@ -161,7 +166,7 @@ def test_off_data_actions_are_rated_down_and_reported():
     # Acting exactly as the data did, at their own states, is supported.
     own = torch.as_tensor(A, dtype=F64).unsqueeze(1)
     sup = replace(model.support, log_tau=-30.0, log_tau_start=-30.0)
-    ev = evaluate(replace(model, support=sup), own, far0[:, :, :] * 0, n)
+    ev = evaluate(replace(model, support=sup), D, own, far0[:, :, :] * 0, n)
     assert ev.off_data == pytest.approx(0.0)
 
 

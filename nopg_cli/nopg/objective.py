@@ -13,6 +13,7 @@ takes one sparse product. NOPG-S at 3000 rows: 0.31 → 0.12 s per update).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
@@ -22,7 +23,7 @@ from torch import Tensor
 from nopg_cli.nopg.kernels import action_logits, epsilon, log_epsilon, log_gauss
 from nopg_cli.nopg.neighbours import Neighbours, truncation_bound
 from nopg_cli.nopg.solve import SkeletonILU, solve_bellman, transition_matrix
-from nopg_cli.nopg.sparse import renormalised_top, top_k, top_positions
+from nopg_cli.nopg.sparse import top_k, top_positions
 from nopg_cli.nopg.support import (
     Support,
     conditional,
@@ -31,6 +32,9 @@ from nopg_cli.nopg.support import (
     log_density_grad,
     unsupported,
 )
+
+if TYPE_CHECKING:
+    from nopg_cli.nopg.variants import Variant
 
 
 @dataclass(frozen=True)
@@ -359,6 +363,7 @@ def row_leak(model: Model, act_next: Tensor) -> Leak:
 
 def evaluate(
     model: Model,
+    variant: Variant,
     act_next: Tensor,
     act_mu0: Tensor,
     k: int,
@@ -369,11 +374,12 @@ def evaluate(
 ) -> Evaluation:
     """Algorithm 1 lines 2–6 for the current policy's action draws.
 
-    act_next: (n, Z, dA) at the next states; act_mu0: (N0, Z, dA) at the μ₀ draws; k: kept
-    entries per row; warm: previous (q, μ) to start an iterative solver from; precond: a
-    preconditioner cache kept across the updates of one fit; with_rows: also return the
-    full (n, K) rows, needed only when k* is (re)checked (NOPG-D: an extra pass);
-    with_support: also return ``off_data`` when the model is not pessimistic.
+    variant: ``variants.variant("d" | "s")``, which builds the rows and pulls the P̂ term's
+    gradient back; act_next: (n, Z, dA) at the next states; act_mu0: (N0, Z, dA) at the μ₀
+    draws; k: kept entries per row; warm: previous (q, μ) to start an iterative solver
+    from; precond: a preconditioner cache kept across the updates of one fit; with_rows:
+    also return the full (n, K) rows, needed only when k* is (re)checked (NOPG-D: an extra
+    pass); with_support: also return ``off_data`` when the model is not pessimistic.
 
     A pessimistic model (``model.support.beta`` > 0) solves with P̂′ = diag(1 − λ)P̂ and
     r′ = r + γλV_halt, and its surrogate adds, per row, −γμᵢ((P̂q)ᵢ − V_halt) ∂λᵢ/∂a to
@@ -381,39 +387,19 @@ def evaluate(
     """
     # The policy computes in float64; a float32 model takes its actions cast (differentiably).
     act_next, act_mu0 = act_next.to(model.dtype), act_mu0.to(model.dtype)
-    deterministic = act_next.shape[1] == 1
-    rows = None
-    if with_rows and deterministic:
-        with torch.no_grad():
-            rows = transition_rows(model, act_next)
-    terminal_rows = torch.nonzero(model.terminal).squeeze(1)
     with torch.no_grad():  # both variants' P̂ terms get their gradients in closed form
-        if deterministic:
-            vals, pos = deterministic_rows(model, act_next, k)
-        else:
-            draws = torch.softmax(draw_logits(model, act_next), dim=2)  # (n, Z, K)
-            eps = draws.mean(1).index_fill_(0, terminal_rows, 0.0)  # transition_rows
-            if with_rows:
-                rows = eps
-            vals, pos, mass = renormalised_top(eps, k)
-        vals.index_fill_(0, terminal_rows, 0.0)
-        cols = (
-            model.next_cols32 if k >= model.next_nb.k else torch.gather(model.next_cols32, 1, pos)
-        )
-        lk = (
-            row_leak(model, act_next)
-            if model.support is not None and (model.pessimistic or with_support)
-            else None
-        )
+        rows = variant.rows(model, act_next, k, with_rows)
+        measure = model.support is not None and (model.pessimistic or with_support)
+        lk = row_leak(model, act_next) if measure else None
     eps0, halt0, u0 = initial_terms(model, act_mu0)
+    vals = rows.vals
     # A sum is NaN or ±inf iff some term is (rows sum to ≤ 1, so no overflow): one reduction
     # instead of an (n, k) boolean mask.
     if not (bool(torch.isfinite(vals.sum())) and bool(torch.isfinite(eps0.sum()))):
         nan = torch.full((), float("nan"), dtype=vals.dtype, device=vals.device)
-        return Evaluation(
-            float("nan"), nan, np.full(model.n, np.nan), np.full(model.n, np.nan), rows
-        )
-    vals_np, cols_np = vals.detach().cpu().numpy(), cols.cpu().numpy()
+        nans = np.full(model.n, np.nan)
+        return Evaluation(float("nan"), nan, nans, nans.copy(), rows.full)
+    vals_np, cols_np = vals.cpu().numpy(), rows.cols.cpu().numpy()
     P = transition_matrix(vals_np, cols_np, model.n)
     r = model.rewards.detach().cpu().numpy().astype(np.float64)
     e0 = eps0.detach().cpu().numpy().astype(np.float64)
@@ -426,40 +412,13 @@ def evaluate(
         P_solve = transition_matrix(vals_np * keep[:, None].astype(vals_np.dtype), cols_np, model.n)
         r = r + model.gamma * model.support.halt_value * lam
     q, mu = solve_bellman(P_solve, model.gamma, r, e0, warm, precond=precond)
+    value, tilt = variant.p_term(model, rows, P, q, mu, keep, lk, act_next)
+    if keep is not None and model.support is not None:
+        value += model.gamma * model.support.halt_value * float(mu @ (1.0 - keep))
     qt = torch.as_tensor(q, dtype=vals.dtype, device=vals.device)
-    mu_kept = mu if keep is None else mu * keep  # the P̂ term's weight, (1 − λᵢ)μᵢ
-    halt_value = 0.0 if model.support is None else model.support.halt_value
-    if deterministic:
-        # NOPG-D's rows carry no graph. The P̂ term's value is γ μᵀP̂′q; its gradient enters
-        # through the policy's actions, as a term whose value is 0 and whose gradient with
-        # respect to π(s′ᵢ) is policy_pull's.
-        pull, value, pq = policy_pull(
-            P, q, mu_kept, model.actions.cpu().numpy(), model.h_a.cpu().numpy(), model.gamma
-        )
-        if keep is not None and lk is not None:
-            lam_grad = lk.grad.squeeze(1).cpu().numpy()
-            pull = pull - (model.gamma * mu * (pq - halt_value))[:, None] * lam_grad
-            value += model.gamma * halt_value * float(mu @ (1.0 - keep))
-        pull_t = torch.as_tensor(pull, dtype=act_next.dtype, device=act_next.device)
-        tilt = (pull_t * act_next.squeeze(1)).sum()
-        surrogate = eps0 @ qt + halt0 + value + (tilt - tilt.detach())
-    else:
-        mut = torch.as_tensor(mu_kept, dtype=vals.dtype, device=vals.device)
-        qk = qt[cols.long()]
-        value = model.gamma * float((mut.unsqueeze(1) * vals * qk).sum())
-        if keep is not None:
-            value += model.gamma * halt_value * float(mu @ (1.0 - keep))
-        surrogate = eps0 @ qt + halt0 + value
-        if act_next.requires_grad:
-            with torch.no_grad():
-                pull_s = stochastic_pull(model, draws, vals, pos, mass, act_next, qk, mut)
-                if keep is not None and lk is not None:
-                    pq_t = (vals * qk).sum(1)
-                    mu_t = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
-                    w_t = model.gamma * mu_t * (pq_t - halt_value)
-                    pull_s = pull_s - w_t[:, None, None] * lk.grad
-            tilt = (pull_s * act_next).sum()
-            surrogate = surrogate + (tilt - tilt.detach())
+    surrogate = eps0 @ qt + halt0 + value
+    if tilt is not None:
+        surrogate = surrogate + (tilt - tilt.detach())
     off = None
     if lk is not None and u0 is not None:
         live = (~model.terminal).cpu().numpy()
@@ -471,6 +430,6 @@ def evaluate(
         surrogate=surrogate,
         q=q,
         mu=mu,
-        rows=rows,
+        rows=rows.full,
         off_data=off,
     )
