@@ -105,11 +105,11 @@ def test_nan_stops_with_last_good_policy(tmp_path, monkeypatch):
     real = fit_mod.evaluate
     calls = {"n": 0}
 
-    def poisoned(model, act_next, act_mu0, k, warm=None, precond=None, **kw):
+    def poisoned(model, variant, act_next, act_mu0, k, warm=None, precond=None, **kw):
         calls["n"] += torch.is_grad_enabled()  # the updates' evaluations, as above
         if calls["n"] == 4 and torch.is_grad_enabled():
             act_next = act_next * float("nan")
-        return real(model, act_next, act_mu0, k, warm, precond, **kw)
+        return real(model, variant, act_next, act_mu0, k, warm, precond, **kw)
 
     monkeypatch.setattr(fit_mod, "evaluate", poisoned)
     demos, task = grid_demos(tmp_path)
