@@ -40,8 +40,9 @@ demo: install
 	$(NOPG) export $(DEMO)/mountaincar.pt --out $(DEMO)/mountaincar.ts.pt --force
 
 # The thesis' experiments (benchmarks/results/*.md + PNGs, stitched into
-# benchmarks/RESULTS.md): a couple of hours on 2 cores. bench-quick is the smoke run.
-BENCHES := lqr_gradient pendulum_grid random_data mountaincar speed
+# benchmarks/RESULTS.md): three hours or so on 2 cores (trust.py alone about one). bench-quick
+# is the smoke run.
+BENCHES := lqr_gradient pendulum_grid random_data mountaincar trust speed
 bench: install
 	for b in $(BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b || exit 1; done
 	$(PY) -m benchmarks.speed --variant s --sizes 1000 3000 10000 30000 100000 \
@@ -54,6 +55,7 @@ bench-quick: install
 		benchmarks.$$b --quick --out $(DEMO)/bench/$$b.md --plots $(DEMO)/bench || exit 1; done
 	for t in pendulum cartpole; do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.random_data \
 		--quick --task $$t --out $(DEMO)/bench/random_$$t.md --plots $(DEMO)/bench || exit 1; done
+	SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.trust --quick --out $(DEMO)/bench/trust.md
 	$(PY) -m benchmarks.speed --quick --out $(DEMO)/bench/speed.md
 	$(PY) -m benchmarks.results --results $(DEMO)/bench --out $(DEMO)/bench/RESULTS.md
 

@@ -25,7 +25,9 @@ QUICK = [
     ("benchmarks.mountaincar", []),
     ("benchmarks.speed", []),
     ("benchmarks.speed", ["--variant", "s", "--sizes", "1000"]),
+    ("benchmarks.trust", ["--jobs", "1"]),
 ]
+NO_PLOTS = ("benchmarks.speed", "benchmarks.trust")
 
 
 @pytest.mark.parametrize(("module", "extra"), QUICK, ids=[m + " ".join(e) for m, e in QUICK])
@@ -35,7 +37,7 @@ def test_quick_mode_writes_a_report(module, extra, tmp_path, monkeypatch):
     mod = importlib.import_module(module)
     out = tmp_path / "report.md"
     args = ["--quick", "--out", str(out), *extra]
-    if module != "benchmarks.speed":
+    if module not in NO_PLOTS:
         args += ["--plots", str(tmp_path)]
     monkeypatch.setattr(sys, "argv", [module, *args])
     mod.main(args)
