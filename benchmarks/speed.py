@@ -47,7 +47,13 @@ def peak_rss_mb() -> float:
 
 
 def measure(
-    n: int, updates: int, threads: int | None, variant: str = "d", warmup: int = 2, seed: int = 0
+    n: int,
+    updates: int,
+    threads: int | None,
+    variant: str = "d",
+    warmup: int = 2,
+    seed: int = 0,
+    pessimism: float = 1.0,
 ) -> dict[str, Any]:
     """Time ``prepare`` and ``updates`` fit-loop updates on n random pendulum transitions."""
     import numpy as np
@@ -66,7 +72,7 @@ def measure(
     task = get_task("pendulum")
     demos = record(task, "random", seed, samples=n)
     base_rss = peak_rss_mb()
-    cfg = FitConfig(seed=seed, variant=variant)
+    cfg = FitConfig(seed=seed, variant=variant, pessimism=pessimism)
     t0 = time.perf_counter()
     prep = prepare(demos, task, cfg, np.random.default_rng(seed))
     prepare_s = time.perf_counter() - t0
@@ -147,11 +153,14 @@ def plot(measured: list[dict[str, Any]], path: Path, label: str) -> None:
     fig.savefig(path)
 
 
-def run_child(n: int, updates: int, threads: int | None, variant: str) -> dict[str, Any]:
+def run_child(
+    n: int, updates: int, threads: int | None, variant: str, pessimism: float = 1.0
+) -> dict[str, Any]:
     """``measure(n)`` in a fresh interpreter, so that ``ru_maxrss`` is that n's alone."""
     root = Path(__file__).resolve().parents[1]
     cmd = [sys.executable, "-m", "benchmarks.speed", "--child", str(n), "--updates", str(updates)]
-    cmd += ["--variant", variant] + (["--threads", str(threads)] if threads else [])
+    cmd += ["--variant", variant, "--pessimism", str(pessimism)]
+    cmd += ["--threads", str(threads)] if threads else []
     out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"n={n} failed:\n{out.stderr[-2000:]}")
@@ -166,17 +175,23 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--variant", choices=("d", "s"), default="d", help="NOPG-D (default) or -S")
     p.add_argument("--sizes", type=int, nargs="+", default=None, help="replace the n's")
+    p.add_argument(
+        "--pessimism", type=float, default=1.0, help="FitConfig.pessimism (0: Eq. 34's model)"
+    )
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     updates = args.updates or (10 if args.quick else 30)
     if args.child is not None:
-        print(json.dumps(measure(args.child, updates, args.threads, args.variant)))
+        r = measure(args.child, updates, args.threads, args.variant, pessimism=args.pessimism)
+        print(json.dumps(r))
         return
 
-    label = f"NOPG-{args.variant.upper()}"
+    label = f"NOPG-{args.variant.upper()}" + (
+        "" if args.pessimism == 1.0 else f", pessimism {args.pessimism:g}"
+    )
     rows, measured = [], []
     for n in args.sizes or (QUICK_N if args.quick else FULL_N):
-        r = run_child(n, updates, args.threads, args.variant)
+        r = run_child(n, updates, args.threads, args.variant, args.pessimism)
         print(f"n={n}: {r}", file=sys.stderr)
         measured.append(r)
         rows.append([fmt.format(r[key]) for _, key, fmt in COLUMNS])

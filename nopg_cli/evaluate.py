@@ -136,7 +136,9 @@ def rollout(
                     rewards=np.asarray(rewards),
                     terminated=bool(term),
                     truncated=bool(trunc),
-                    success=task.success(bool(term), bool(trunc), len(rewards)),
+                    success=task.episode_success(
+                        bool(term), bool(trunc), len(rewards), float(np.sum(rewards))
+                    ),
                     frames=frames,
                 )
             )

@@ -191,3 +191,13 @@ def test_eval_warns_when_the_model_overrates_the_policy(mc_policy, tmp_path, cli
     r = cli("eval", path, "--episodes", "3")
     assert r.exit_code == 0, r.output
     assert ("overrates this policy" in r.output) == warned
+
+
+def test_tasks_judged_by_their_return_have_a_success_test():
+    """Pendulum succeeds at the thesis' −500 from the bottom, so eval can say it failed;
+    mountaincar keeps its own test (the flag), and a task with neither says None."""
+    pendulum, mc, lqr = get_task("pendulum"), get_task("mountaincar"), get_task("lqr")
+    assert pendulum.episode_success(False, True, 500, -400.0) is True
+    assert pendulum.episode_success(False, True, 500, -3700.0) is False
+    assert mc.episode_success(True, False, 120, -3700.0) is True
+    assert lqr.episode_success(False, True, 30, -1.0) is None

@@ -27,9 +27,7 @@ from nopg_cli.nopg.sparse import top_k, top_positions
 from nopg_cli.nopg.support import (
     Support,
     conditional,
-    leak,
     log_density,
-    log_density_grad,
     unsupported,
 )
 
@@ -344,21 +342,34 @@ class Leak:
     u: Tensor
 
 
-def row_leak(model: Model, act_next: Tensor) -> Leak:
-    """The support measure at every (s′ᵢ, a_z) and the rows' leak (``support``), no graph."""
+def row_leak(model: Model, act_next: Tensor, grad: bool = True) -> Leak:
+    """The support measure at every (s′ᵢ, a_z) and the rows' leak (``support``), no graph.
+
+    ``grad``: also ∂λ/∂a, which is 0 off the ramp, so only the rows on it pay for the
+    softmax and the product with their candidates' actions (10⁵ rows: most are off it).
+    """
     sup = model.support
     assert sup is not None
-    log_d, g = log_density_grad(model.next_nb.log_psi, model.nbr_actions_next, act_next, sup.h)
+    log_psi, nbr = model.next_nb.log_psi, model.nbr_actions_next
+    logits = action_logits(log_psi, nbr, act_next, sup.h)  # (n, Z, K)
+    log_d0 = torch.logsumexp(logits, dim=2)
+    log_d = log_d0
     if model.next_shift is not None:  # back to the density the threshold was made with
-        log_d = log_d + model.next_shift.to(log_d.dtype).unsqueeze(1)
-    lam, dlam = leak(sup, log_d, g)
-    live = (~model.terminal).to(lam.dtype)
+        log_d = log_d0 + model.next_shift.to(log_d0.dtype).unsqueeze(1)
+    u_raw = (sup.log_tau - log_d) / sup.width
+    u = u_raw.clamp(0.0, 1.0)
+    live = (~model.terminal).to(u.dtype)
     z = act_next.shape[1]
-    return Leak(
-        lam=lam.mean(1) * live,
-        grad=dlam * (live / z)[:, None, None],
-        u=unsupported(sup, log_d).mean(1) * live,
-    )
+    dlam = torch.zeros_like(act_next)
+    if grad and sup.beta > 0:
+        ramp = (u_raw > 0) & (u_raw < 1)  # (n, Z)
+        on = torch.nonzero(ramp.any(1)).squeeze(1)
+        if len(on):
+            w = torch.exp(logits[on] - log_d0[on].unsqueeze(2))
+            g = (torch.bmm(w, nbr[on]) - act_next[on]) / (sup.h * sup.h)  # ∂log d/∂a
+            ramp_on = ramp[on].to(g.dtype).unsqueeze(2)
+            dlam[on] = -(sup.beta / sup.width) * ramp_on * g * (live[on] / z)[:, None, None]
+    return Leak(lam=(sup.beta * u).mean(1) * live, grad=dlam, u=u.mean(1) * live)
 
 
 def evaluate(
@@ -390,7 +401,7 @@ def evaluate(
     with torch.no_grad():  # both variants' P̂ terms get their gradients in closed form
         rows = variant.rows(model, act_next, k, with_rows)
         measure = model.support is not None and (model.pessimistic or with_support)
-        lk = row_leak(model, act_next) if measure else None
+        lk = row_leak(model, act_next, grad=act_next.requires_grad) if measure else None
     eps0, halt0, u0 = initial_terms(model, act_mu0)
     vals = rows.vals
     # A sum is NaN or ±inf iff some term is (rows sum to ≤ 1, so no overflow): one reduction

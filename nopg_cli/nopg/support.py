@@ -18,7 +18,8 @@ density ``log_tau`` — ``ratio`` × the median leave-one-out density of the dat
 
 The leak keeps the model linear in q, so q = (I − γP̂′)⁻¹r′ and μ = (I − γP̂′)⁻ᵀε₀′ are
 solved as before, and its gradient has a closed form: ∂λᵢ/∂a = −(β/width) ∂log d/∂a on the
-ramp, with ∂log d/∂a = Σⱼ wⱼ (aⱼ − a)/h² (w: the support kernel's softmax over the row).
+ramp, with ∂log d/∂a = Σⱼ wⱼ (aⱼ − a)/h² (w: the support kernel's softmax over the row);
+``objective.row_leak`` computes both.
 """
 
 from __future__ import annotations
@@ -69,18 +70,6 @@ def log_density(log_psi: Tensor, nbr_actions: Tensor, act: Tensor, h: Tensor) ->
     return torch.logsumexp(action_logits(log_psi, nbr_actions, act, h), dim=2)
 
 
-def log_density_grad(
-    log_psi: Tensor, nbr_actions: Tensor, act: Tensor, h: Tensor
-) -> tuple[Tensor, Tensor]:
-    """``log_density`` (m, Z) and its gradient with respect to each action, (m, Z, dA):
-    Σⱼ wⱼ (aⱼ − a)/h², w the softmax of the row's logits."""
-    logits = action_logits(log_psi, nbr_actions, act, h)  # (m, Z, K)
-    log_d = torch.logsumexp(logits, dim=2)
-    w = torch.exp(logits - log_d.unsqueeze(2))
-    grad = (torch.bmm(w, nbr_actions) - act) / (h * h)
-    return log_d, grad
-
-
 def conditional(log_d: Tensor, log_psi: Tensor) -> Tensor:
     """``log_density`` (m, Z) less the state part log Σⱼ ψⱼ(s): how likely the action is
     among the actions the data took near s, however far s is from the data. The start's
@@ -93,14 +82,6 @@ def conditional(log_d: Tensor, log_psi: Tensor) -> Tensor:
 def unsupported(sup: Support, log_d: Tensor) -> Tensor:
     """u ∈ [0, 1] of each log density (any shape): 0 where the data support the pair."""
     return ((sup.log_tau - log_d) / sup.width).clamp(0.0, 1.0)
-
-
-def leak(sup: Support, log_d: Tensor, grad_log_d: Tensor) -> tuple[Tensor, Tensor]:
-    """λ = β·u (m, Z) and ∂λ/∂a (m, Z, dA): zero off the ramp, where u is flat."""
-    u_raw = (sup.log_tau - log_d) / sup.width
-    lam = sup.beta * u_raw.clamp(0.0, 1.0)
-    on_ramp = ((u_raw > 0) & (u_raw < 1)).to(grad_log_d.dtype).unsqueeze(2)
-    return lam, -(sup.beta / sup.width) * on_ramp * grad_log_d
 
 
 def reference_log_tau(

@@ -120,8 +120,22 @@ class Task:
             env.close()
 
     def success(self, terminated: bool, truncated: bool, length: int) -> bool | None:
-        """Whether an evaluation episode succeeded; ``None`` where the task has no notion."""
+        """Whether an evaluation episode succeeded; ``None`` where the task has no notion
+        (or judges the return instead: ``success_return``)."""
         return None
+
+    # An episode succeeds when its return reaches this, for tasks judged by their return
+    # (pendulum: −500 from the bottom, "satisfactory" in the thesis, §5.2); None: no such test.
+    success_return: ClassVar[float | None] = None
+
+    def episode_success(
+        self, terminated: bool, truncated: bool, length: int, ret: float
+    ) -> bool | None:
+        """``success``, or else the ``success_return`` test, or None."""
+        ok = self.success(terminated, truncated, length)
+        if ok is None and self.success_return is not None:
+            return bool(ret >= self.success_return)
+        return ok
 
     def phase_plane(self) -> PhasePlane | None:
         """The 2-D slice eval draws, or None."""

@@ -29,6 +29,8 @@ class PendulumTask(Task):
             ),
         )
 
+    success_return = -500.0
+
     # The evaluation protocol starts at the bottom at rest (θ = π, θ̇ = 0), deterministic,
     # so one episode says all; μ₀ for fit is that single state too.
     def reset_eval(self, env: gym.Env, rng: np.random.Generator) -> np.ndarray:
