@@ -25,6 +25,7 @@ from nopg_cli.nopg.support import (
     SUPPORT_WIDTH,
     Support,
     action_floor,
+    best_value,
     halt_value,
     reference_log_tau,
 )
@@ -299,6 +300,7 @@ def support_model(
         log_psi, idx = self_nb.log_psi[:, 1:], self_nb.idx[:, 1:]
     else:  # a single sample: nothing to leave it out against; it supports itself
         log_psi, idx = self_nb.log_psi, self_nb.idx
+    # An episode that can end (a fall, a goal) makes "nothing more to earn" an outcome.
     can_end = task.can_end or bool(demos.terminated.any())
     log_tau, log_tau_start = reference_log_tau(log_psi, At[idx], At, h, SUPPORT_RATIO)
     return Support(
@@ -310,6 +312,7 @@ def support_model(
         halt_value=halt_value(
             demos.rewards, demos.terminated, list(demos.episode_slices()), gamma, can_end
         ),
+        best_value=best_value(demos.rewards, gamma, can_end),
     )
 
 
@@ -406,10 +409,8 @@ class AscentGuard:
     DROP = 0.02
     MIN_LR = 1e-5
 
-    def __init__(self, prep: Prepared, demos: Demos, task: Task, lr: float) -> None:
-        can_end = task.can_end or bool(demos.terminated.any())
-        span = abs(best_value(demos.rewards, prep.gamma, can_end) - prep.support.halt_value)
-        self.tol = self.DROP * span
+    def __init__(self, prep: Prepared, lr: float) -> None:
+        self.tol = self.DROP * prep.support.span
         self.lr = lr
         self.best: dict[str, torch.Tensor] | None = None
         self.best_j = -math.inf
@@ -468,7 +469,7 @@ def optimise(
     k = min(k, up.model.next_nb.k)  # ≤ candidates
     state = FitState(net=net)
     good = {kk: v.clone() for kk, v in net.state_dict().items()}
-    guard = AscentGuard(prep, demos, task, cfg.lr) if up.model.pessimistic else None
+    guard = AscentGuard(prep, cfg.lr) if up.model.pessimistic else None
     # disable=None: a bar on a terminal, silence in logs and pipes (make demo, CI).
     bar = tqdm(range(cfg.iterations), disable=None if progress else True, desc=desc, unit="it")
     try:
@@ -548,12 +549,10 @@ def run_fit(
     meta["selection"] = info  # starts tried, and which fit's policy was kept, with Ĵs
     meta["truncation_bound"] = bounds
     meta["support"] = support_metadata(prep.support, final.off_data)
-    can_end = task.can_end or bool(demos.terminated.any())
-    meta["support"]["top_value"] = best_value(demos.rewards, prep.gamma, can_end)
     if final.off_data is not None and final.off_data > OFF_DATA_WARNING:
         meta["warnings"].append(off_data_warning(final.off_data))
     worst = meta["support"]["halt_value"]
-    span = abs(meta["support"]["top_value"] - worst)
+    span = prep.support.span
     if math.isfinite(final.j_hat) and final.j_hat <= worst + WORST_TOLERANCE * span:
         meta["warnings"].append(
             f"the model rates the fitted policy at J_hat {final.j_hat:.4g}, about the worst "
@@ -626,13 +625,6 @@ def bandwidth_sensitivity(
     return out
 
 
-def best_value(rewards: np.ndarray, gamma: float, can_end: bool) -> float:
-    """The best return the data allow: r_max/(1 − γ), or 0 where episodes end and that is
-    better; with ``halt_value`` it spans the scale on which ``eval`` judges Ĵ's error."""
-    best = float(np.max(rewards)) / (1.0 - gamma)
-    return max(best, 0.0) if can_end else best
-
-
 def support_metadata(sup: Support, off_data: float | None) -> dict[str, Any]:
     """The support measure's settings (``eval`` recomputes it) and the fit's off-data share."""
     return {
@@ -642,6 +634,7 @@ def support_metadata(sup: Support, off_data: float | None) -> dict[str, Any]:
         "width": sup.width,
         "pessimism": sup.beta,
         "halt_value": sup.halt_value,
+        "top_value": sup.best_value,
         "off_data": off_data,
     }
 

@@ -379,8 +379,9 @@ def test_ascent_guard_restores_the_best_policy_and_halves_the_step(tmp_path):
 
     demos, task = grid_demos(tmp_path)
     prep = prepare(demos, task, FitConfig(), np.random.default_rng(0))
-    prep = dc_replace(prep, support=dc_replace(prep.support, halt_value=-100.0))
-    guard = AscentGuard(prep, demos, task, lr=0.01)
+    prep = dc_replace(prep, support=dc_replace(prep.support, halt_value=-100.0, best_value=0.0))
+    guard = AscentGuard(prep, lr=0.01)
+    assert guard.tol == pytest.approx(2.0)  # 2 % of the span of returns, 100
     net = torch.nn.Linear(1, 1)
 
     class Up:

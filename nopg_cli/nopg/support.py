@@ -51,6 +51,12 @@ class Support:
     beta: float
     halt_value: float
     log_tau_start: float = 0.0  # the same for ``conditional`` densities, used at the start
+    best_value: float = 0.0  # ``best_value``: with halt_value, the span of returns allowed
+
+    @property
+    def span(self) -> float:
+        """|best − worst| of the returns the data allow: the scale of Ĵ's tolerances."""
+        return abs(self.best_value - self.halt_value)
 
     def to(self, device=None, dtype: torch.dtype | None = None) -> Support:
         return replace(self, h=self.h.to(device=device, dtype=dtype or self.h.dtype))
@@ -123,6 +129,13 @@ def halt_value(
     if not np.isfinite(worst):
         worst = float(np.min(rewards)) / (1.0 - gamma)
     return min(float(worst), 0.0) if can_end else float(worst)
+
+
+def best_value(rewards: np.ndarray, gamma: float, can_end: bool) -> float:
+    """The best return the data allow: r_max/(1 − γ), or 0 where episodes end and that is
+    better; with ``halt_value`` it spans the scale on which ``fit`` and ``eval`` judge Ĵ."""
+    best = float(np.max(rewards)) / (1.0 - gamma)
+    return max(best, 0.0) if can_end else best
 
 
 def action_floor(actions: np.ndarray, span: np.ndarray, max_levels: int = 12) -> np.ndarray:
