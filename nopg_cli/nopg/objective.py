@@ -8,6 +8,11 @@ to each action a has a closed form (``policy_pull``, ``stochastic_pull``) and on
 policy network is differentiated — no autograd graph over the n·k kept entries (NOPG-D at
 10⁵ rows: its surrogate and backward pass took 0.27 s of a 1.4 s update; the closed form
 takes one sparse product. NOPG-S at 3000 rows: 0.31 → 0.12 s per update).
+
+A pessimistic model (``Model.support``, ``nopg.support``) leaks λᵢ of row i to an
+absorbing state worth V_halt: P̂′ = diag(1 − λ)P̂, r′ = r + γλV_halt, and the surrogate
+gains the leak's own closed-form pull (``row_leak``, ``evaluate``). Which rows and pull a
+variant uses is ``nopg.variants``' business; ``evaluate`` is the same for both.
 """
 
 from __future__ import annotations
