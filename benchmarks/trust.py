@@ -31,8 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import RESULTS, fmt_ci, record, table, write_report
-
-THIN = 0.10  # report.THIN_WARNING
+from nopg_cli.report import THIN_WARNING
 
 
 @dataclass(frozen=True)
@@ -98,9 +97,9 @@ def run_cell(args: tuple[Case, int, str, int]) -> dict:
     eval_flags = {
         "overrated": s.get("overrated_by") is not None,
         "failed episodes": s.get("failed_episodes") is not None,
-        "off-data visits": float(s.get("thin_mass") or 0.0) > THIN,
+        "off-data visits": float(s.get("thin_mass") or 0.0) > THIN_WARNING,
         # eval prints this one only beside a failure or an overrated Ĵ (``report``).
-        "thin rollout states": float(s.get("rollout_thin") or 0.0) > THIN
+        "thin rollout states": float(s.get("rollout_thin") or 0.0) > THIN_WARNING
         and (s.get("overrated_by") is not None or s.get("failed_episodes") is not None),
     }
     return {

@@ -208,13 +208,13 @@ def support_off_data(pf: PolicyFile, seed: int = 0) -> float | None:
         return None
     sp = meta["support"]
     h = torch.as_tensor(sp["h"], dtype=torch.float64)
-    sup = Support(
-        h,
-        float(sp["log_tau"]),
-        float(sp["width"]),
-        0.0,
-        float(sp["halt_value"]),
-        float(sp.get("log_tau_start", 0.0)),
+    sup = Support(  # β = 0: the preview measures, it does not leak
+        h=h,
+        log_tau=float(sp["log_tau"]),
+        width=float(sp["width"]),
+        beta=0.0,
+        halt_value=float(sp["halt_value"]),
+        log_tau_start=float(sp.get("log_tau_start", 0.0)),
     )
     S, A = m["support_states"].numpy(), m["support_actions"].to(torch.float64)
     h_s, k = m["h_s"].numpy(), min(len(S), int(meta.get("candidates", 128)))

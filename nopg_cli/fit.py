@@ -235,12 +235,12 @@ def prepare(
         h_a = ha_over
     else:
         h_a = np.maximum(h_a, action_floor(A, task_high - task_low))
-    if ha_over is None:
         # The shape follows the task's bounds (what the actuators span), the widening below
         # the policy's range (which actions it can ask the model about).
         h_a = isotropic_actions(h_a, task_low, task_high)
-    # The support kernel: the transition kernel before the widening that serves the
-    # gradient. With CV's own per-dimension shape instead, data whose actions lie on a
+    # The support kernel: the transition kernel's shape, and only √ of the widening that
+    # serves the gradient (``FitConfig.support_widening``, applied below). With CV's own
+    # per-dimension shape instead, data whose actions lie on a
     # manifold (the appendix-B LQR: u₁ − u₂ fixed by the state) get h ≈ 0 across it, and
     # even the behaviour's mean gain leaked on 22 % of its rows.
     h_support = _per_dim(cfg.support_bandwidth, A.shape[1], "--support-bandwidth")
@@ -393,6 +393,11 @@ class Updater:
         return {"mean": float(beta.mean()), "median": float(beta.median())}
 
 
+def copy_state(net: PolicyNet) -> dict[str, torch.Tensor]:
+    """A detached copy of the policy's parameters, to restore with ``load_state_dict``."""
+    return {kk: v.clone() for kk, v in net.state_dict().items()}
+
+
 class AscentGuard:
     """Backtracking for the pessimistic model's ascent, and its best policy.
 
@@ -420,7 +425,7 @@ class AscentGuard:
         """Whether to step from these parameters (else they were replaced by the best)."""
         if j_hat >= self.best_j:
             self.best_j = j_hat
-            self.best = {kk: v.clone() for kk, v in net.state_dict().items()}
+            self.best = copy_state(net)
             return True
         if j_hat >= self.best_j - self.tol or self.best is None or self.lr <= self.MIN_LR:
             return True
@@ -439,7 +444,7 @@ def choose_start(up: Updater, demos: Demos, cfg: FitConfig) -> dict[str, float]:
     tried = {}
     if cfg.init == "auto":
         tried["random"] = up.evaluate(up.model.next_nb.k, grad=False).j_hat
-        random_start = {kk: v.clone() for kk, v in up.net.state_dict().items()}
+        random_start = copy_state(up.net)
     clone_actions(up.net, demos.observations, demos.actions, cfg.clone_steps, seed=cfg.seed)
     if cfg.init == "auto":
         tried["bc"] = up.evaluate(up.model.next_nb.k, grad=False).j_hat
@@ -468,7 +473,7 @@ def optimise(
         k = cfg.k
     k = min(k, up.model.next_nb.k)  # ≤ candidates
     state = FitState(net=net)
-    good = {kk: v.clone() for kk, v in net.state_dict().items()}
+    good = copy_state(net)
     guard = AscentGuard(prep, cfg.lr) if up.model.pessimistic else None
     # disable=None: a bar on a terminal, silence in logs and pipes (make demo, CI).
     bar = tqdm(range(cfg.iterations), disable=None if progress else True, desc=desc, unit="it")
@@ -480,7 +485,7 @@ def optimise(
             if not (math.isfinite(ev.j_hat) and grads_ok):
                 state.stop_reason = f"non-finite Ĵ or gradient at update {it}"
                 break
-            good = {kk: v.clone() for kk, v in net.state_dict().items()}
+            good = copy_state(net)
             state.history.append({"update": it, "j_hat": ev.j_hat, "k": k})
             bar.set_postfix(J=f"{ev.j_hat:.4g}", k=k)
             if guard is not None and not guard.accept(ev.j_hat, net, up):
@@ -530,7 +535,7 @@ def run_fit(
         prep0 = replace(prep, model=replace(prep.model, support=sup0), support=sup0)
         cfg0 = replace(cfg, pessimism=0.0)
         up0, state0, *_ = optimise(prep0, demos, task, cfg0, progress, "nopg fit, Eq. 34 rival")
-        own = {kk: v.clone() for kk, v in net.state_dict().items()}
+        own = copy_state(net)
         net.load_state_dict(up0.net.state_dict())
         rival = up.evaluate(k, grad=False, support=True)
         info["rival_j_hat"] = rival.j_hat
@@ -548,27 +553,8 @@ def run_fit(
     meta = _metadata(demos, task, cfg, prep, k, state, final.j_hat, low, high)
     meta["selection"] = info  # starts tried, and which fit's policy was kept, with Ĵs
     meta["truncation_bound"] = bounds
-    meta["support"] = support_metadata(prep.support, final.off_data)
-    if final.off_data is not None and final.off_data > OFF_DATA_WARNING:
-        meta["warnings"].append(off_data_warning(final.off_data))
-    worst = meta["support"]["halt_value"]
-    span = prep.support.span
-    if math.isfinite(final.j_hat) and final.j_hat <= worst + WORST_TOLERANCE * span:
-        meta["warnings"].append(
-            f"the model rates the fitted policy at J_hat {final.j_hat:.4g}, about the worst "
-            f"return the data allow ({worst:.4g}): it found no policy that does better on "
-            "these data (record demonstrations that reach the goal from more states)"
-        )
-    if prep.model.pessimistic and math.isfinite(final.j_hat):
-        alt = bandwidth_sensitivity(demos, task, cfg, prep, net, k)
-        meta["support"]["j_hat_state_bandwidth"] = alt
-        drop = final.j_hat - min(alt.values())
-        if drop > SENSITIVITY_WARNING * span:
-            meta["warnings"].append(
-                f"J_hat rests on the state bandwidth: {final.j_hat:.4g}, but "
-                f"{min(alt.values()):.4g} with it ×{min(alt, key=lambda f: alt[f])}; the data do "
-                "not pin this policy's return down (record where the policy goes; nopg eval --png)"
-            )
+    meta["support"], warnings = trust_checks(demos, task, cfg, prep, net, k, final)
+    meta["warnings"] += warnings
     snapshot = {
         "support_states": torch.as_tensor(demos.observations, dtype=DTYPE),
         "support_actions": torch.as_tensor(demos.actions, dtype=DTYPE),
@@ -586,6 +572,36 @@ def run_fit(
 
 OFF_DATA_WARNING = 0.10
 WORST_TOLERANCE = 0.01  # of the span between the worst and the best return the data allow
+
+
+def trust_checks(
+    demos: Demos, task: Task, cfg: FitConfig, prep: Prepared, net: PolicyNet, k: int, ev: Evaluation
+) -> tuple[dict[str, Any], list[str]]:
+    """The fitted policy's support metadata and the warnings that say where its Ĵ cannot be
+    trusted: visits off the data, Ĵ at the worst return, Ĵ resting on the state bandwidth
+    (``bandwidth_sensitivity``, pessimistic fits only). ev: the policy's final evaluation."""
+    meta = support_metadata(prep.support, ev.off_data)
+    warnings = []
+    if ev.off_data is not None and ev.off_data > OFF_DATA_WARNING:
+        warnings.append(off_data_warning(ev.off_data))
+    worst, span = prep.support.halt_value, prep.support.span
+    if math.isfinite(ev.j_hat) and ev.j_hat <= worst + WORST_TOLERANCE * span:
+        warnings.append(
+            f"the model rates the fitted policy at J_hat {ev.j_hat:.4g}, about the worst "
+            f"return the data allow ({worst:.4g}): it found no policy that does better on "
+            "these data (record demonstrations that reach the goal from more states)"
+        )
+    if prep.model.pessimistic and math.isfinite(ev.j_hat):
+        alt = bandwidth_sensitivity(demos, task, cfg, prep, net, k)
+        meta["j_hat_state_bandwidth"] = alt
+        factor = min(alt, key=lambda f: alt[f])
+        if ev.j_hat - alt[factor] > SENSITIVITY_WARNING * span:
+            warnings.append(
+                f"J_hat rests on the state bandwidth: {ev.j_hat:.4g}, but {alt[factor]:.4g} "
+                f"with it ×{factor}; the data do not pin this policy's return down (record "
+                "where the policy goes; nopg eval --png)"
+            )
+    return meta, warnings
 
 
 def off_data_warning(off: float) -> str:

@@ -94,17 +94,16 @@ class Model:
             log_psi = x.log_psi if by is None else x.log_psi - by.unsqueeze(1)
             return Neighbours(idx=x.idx.to(device), log_psi=f(log_psi))
 
-        next_shift = shift(self.next_nb)
-        if next_shift is not None and self.next_shift is not None:
-            next_shift = next_shift + self.next_shift.to(next_shift)
-        elif next_shift is None:
-            next_shift = self.next_shift
+        by = shift(self.next_nb)
+        next_shift = self.next_shift
+        if by is not None:
+            next_shift = by if next_shift is None else by + next_shift.to(by)
 
         return Model(
             actions=f(self.actions),
             rewards=f(self.rewards),
             terminal=self.terminal.to(device),
-            next_nb=nb(self.next_nb, shift(self.next_nb)),
+            next_nb=nb(self.next_nb, by),
             mu0_nb=nb(self.mu0_nb, shift(self.mu0_nb)),
             nbr_actions_next=f(self.nbr_actions_next),
             nbr_actions_mu0=f(self.nbr_actions_mu0),
