@@ -278,7 +278,10 @@ def test_cli_fit_warns_when_data_cannot_rank_policies(tmp_path, cli):
     assert load_policy(out).metadata["warnings"]
     # Data that reach the flag can rank policies: no warning.
     good, out2 = tmp_path / "mc.npz", tmp_path / "mc.pt"
-    cli("record", "mountaincar", "--source", "script", "--episodes", "2", "--out", good)
+    # Seeded: one scripted episode in five misses the flag, so a fresh seed failed 1 run in 25.
+    r = cli("record", "mountaincar", "--source", "script", "--episodes", "2", "--seed", "0",
+            "--out", good)  # fmt: skip
+    assert r.exit_code == 0, r.output
     assert load_demos(good).terminated.any()
     r = cli("fit", good, "--iterations", "2", "--out", out2, "--quiet")
     assert r.exit_code == 0 and "nothing to learn" not in r.stderr
