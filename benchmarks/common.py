@@ -19,21 +19,14 @@ from nopg_cli.record.session import Session
 from nopg_cli.tasks import Task, get_task
 
 
-class MemorySession(Session):
-    """A recording session that keeps its episodes in memory and never writes a file."""
-
-    def save(self) -> None:
-        pass
-
-
 def record(task: Task | str, source: str, seed: int, noise: float = 0.0, **how) -> Demos:
     """Demos from a headless source, in process: ``how`` is ``episodes=`` (script),
     ``samples=`` (random) or ``shape=`` (grid)."""
     task = get_task(task) if isinstance(task, str) else task
     rng = np.random.default_rng(seed)
-    session = MemorySession(
+    session = Session(
         task,
-        "in-memory.npz",
+        None,  # in memory: no file
         force=True,
         source=source,
         action_noise_std=noise,

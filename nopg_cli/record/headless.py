@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from nopg_cli.demos import EpisodeBuffer
@@ -28,6 +30,7 @@ def record_script(session: Session, episodes: int, noise: float, rng: np.random.
                     break
             session.keep(ep)
     finally:
+        session.flush()  # also on Ctrl+C: every finished episode is kept
         env.close()
 
 
@@ -54,6 +57,7 @@ def record_random(session: Session, samples: int, noise: float, rng: np.random.G
                 obs = task.random_reset(env, rng)
         session.keep(ep)  # the last, cut episode (closed as truncated)
     finally:
+        session.flush()
         env.close()
 
 
@@ -73,8 +77,12 @@ def record_grid(session: Session, shape: tuple[int, ...], noise: float, rng: np.
             ep.add(obs, a, float(reward), np.asarray(nxt, dtype=np.float64), term, not term)
             session.keep(ep, save=False)  # one file write at the end, not one per point
     finally:
-        session.save()  # also on Ctrl+C: every recorded point is kept
+        session.flush()  # also on Ctrl+C: every recorded point is kept
         env.close()
+
+
+# One env step and one stored transition per cell: beyond this a grid would run for days.
+MAX_GRID_CELLS = 10**7
 
 
 def parse_grid(spec: str) -> tuple[int, ...]:
@@ -85,4 +93,7 @@ def parse_grid(spec: str) -> tuple[int, ...]:
         raise ValueError(f"grid {spec!r} is not like 20x20x2") from None
     if not shape or any(s < 1 for s in shape):
         raise ValueError(f"grid {spec!r} needs positive sizes")
+    cells = math.prod(shape)
+    if cells > MAX_GRID_CELLS:
+        raise ValueError(f"grid {spec!r} has {cells:.3g} cells, at most {MAX_GRID_CELLS:.0e}")
     return shape

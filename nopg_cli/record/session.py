@@ -1,7 +1,8 @@
-"""A recording session: the one output file, rewritten atomically after every finished episode."""
+"""A recording session: the one output file, rewritten atomically as episodes finish."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -9,8 +10,14 @@ import numpy as np
 
 from nopg_cli.demos import EpisodeBuffer, from_episodes, make_metadata, save_demos
 from nopg_cli.errors import NopgError
-from nopg_cli.files import refuse_existing
+from nopg_cli.files import check_writable, refuse_existing
 from nopg_cli.tasks import Task
+
+# The whole file is rewritten (and recompressed) on each save, so saving after every one of
+# many short episodes would cost O(n²). A save waits until this many times its own last
+# duration has passed since it ended: saving then takes at most 1/(1 + SAVE_SPACING) of a
+# session. Slow episodes (a person driving, the scripted sources) are saved one by one.
+SAVE_SPACING = 4.0
 
 
 def noisy(action: np.ndarray, std: float, rng: np.random.Generator, low, high) -> np.ndarray:
@@ -22,18 +29,22 @@ def noisy(action: np.ndarray, std: float, rng: np.random.Generator, low, high) -
 
 
 class Session:
-    """Collects episodes of one task and keeps ``out`` on disk up to date with all of them.
+    """Collects episodes of one task and keeps ``out`` on disk up to date with them.
 
-    The file is replaced atomically each time, so killing the process at any moment leaves
-    either the previous or the new complete file, never a broken one.
+    The file is replaced atomically, with Ctrl+C / SIGTERM held until the rename is done, so
+    killing the process at any moment leaves either the previous or the new complete file,
+    and ``saved`` (episodes in the file on disk) is never more than the file holds. Call
+    ``flush`` when recording ends. ``out=None`` keeps the episodes in memory only.
     """
 
-    def __init__(self, task: Task, out: str | Path, *, force: bool, **meta: Any) -> None:
+    def __init__(self, task: Task, out: str | Path | None, *, force: bool, **meta: Any) -> None:
         self.task = task
-        self.out = Path(out)
-        refuse_existing(self.out, force)
-        if self.out.suffix != ".npz":
-            raise NopgError("output must end in .npz", self.out)
+        self.out = None if out is None else Path(out)
+        if self.out is not None:
+            refuse_existing(self.out, force)
+            if self.out.suffix != ".npz":
+                raise NopgError("output must end in .npz", self.out)
+            check_writable(self.out)
         self.metadata = make_metadata(
             task=task.name,
             env_id=task.env_id,
@@ -42,11 +53,15 @@ class Session:
             **meta,
         )
         self.episodes: list[EpisodeBuffer] = []
+        self.saved = 0  # episodes in the file on disk
+        self._next_save = 0.0  # monotonic time before which an automatic save waits
 
     def keep(self, episode: EpisodeBuffer, *, save: bool = True) -> None:
+        """Add a finished episode; write the file now if ``save`` and it is due (see
+        ``SAVE_SPACING``), else at the next due save or ``flush``."""
         if len(episode):
             self.episodes.append(episode)
-            if save:
+            if save and time.monotonic() >= self._next_save:
                 self.save()
 
     def discard_last(self) -> None:
@@ -54,13 +69,36 @@ class Session:
             self.episodes.pop()
             if self.episodes:
                 self.save()
-            elif self.out.exists():
+            elif self.out is not None and self.out.exists():
                 self.out.unlink()
+                self.saved = 0
+
+    def flush(self) -> None:
+        """Write every kept episode that is not on disk yet."""
+        if self.saved != len(self.episodes):
+            self.save()
 
     def save(self) -> None:
-        if self.episodes:
+        if not self.episodes or self.out is None:
+            return
+        t0 = time.monotonic()
+        count = len(self.episodes)
+        try:
             save_demos(self.out, from_episodes(self.episodes, self.metadata), overwrite=True)
+        except OSError as e:
+            raise NopgError(
+                f"could not save episode {count} ({e.strerror or e}); the file holds the "
+                f"first {self.saved}",
+                self.out,
+            ) from None
+        self.saved = count
+        done = time.monotonic()
+        self._next_save = done + SAVE_SPACING * (done - t0)
 
     @property
     def transitions(self) -> int:
         return sum(len(e) for e in self.episodes)
+
+    @property
+    def saved_transitions(self) -> int:
+        return sum(len(e) for e in self.episodes[: self.saved])
