@@ -37,7 +37,7 @@ import numpy as np
 
 from nopg_cli import __version__
 from nopg_cli.errors import NopgError
-from nopg_cli.files import atomic_target, refuse_existing
+from nopg_cli.files import atomic_target, refuse_existing, same_file
 
 FORMAT_VERSION = 1
 
@@ -65,6 +65,8 @@ REQUIRED_METADATA = (
     "created_at",
     "package_version",
 )
+# Kernels square distances: beyond this, float64 (and float32 far sooner) loses them.
+MAX_MAGNITUDE = 1e9
 # Chained states are copied, not recomputed, so they match exactly; the slack only forgives
 # files written by other tools in float32.
 _CHAIN_ATOL = 1e-6
@@ -239,18 +241,17 @@ def load_demos(path: str | Path) -> Demos:
             if head[:1] == b"\x80":  # the protocol opcode that starts every modern pickle
                 raise NopgError("holds pickled data, which nopg never loads", path)
             raise NopgError("unreadable: not an .npz file", path)
-        with np.load(path, allow_pickle=False) as npz:
-            if not isinstance(npz, np.lib.npyio.NpzFile):
-                raise NopgError("not a demonstration file (a bare .npy array, not an .npz)", path)
-            contents = {k: npz[k] for k in npz.files}
+        if head.startswith(b"\x93NUMPY"):
+            raise NopgError("not a demonstration file (a bare .npy array, not an .npz)", path)
+        contents = read_members(path, (*ARRAY_FIELDS, "metadata"))
     except NopgError:
         raise
     except ValueError as e:
         if "pickle" in str(e).lower():
             raise NopgError("holds pickled data, which nopg never loads", path) from None
-        raise NopgError(f"not a readable .npz file ({e})", path) from None
+        raise NopgError(f"not a readable .npz file ({str(e)[:120]})", path) from None
     except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-        raise NopgError(f"unreadable or truncated .npz file ({e})", path) from None
+        raise NopgError(f"unreadable or truncated .npz file ({str(e)[:120]})", path) from None
 
     if "metadata" not in contents:
         raise NopgError("not a nopg demonstration file (no metadata)", path)
@@ -274,6 +275,64 @@ def load_demos(path: str | Path) -> Demos:
     demos = Demos(**arrays, metadata=metadata, files=(str(path),))
     validate(demos, path)
     return demos
+
+
+# Limits on what a file may make us allocate: far above any recording (10⁶ transitions of a
+# 100-D task are 0.8 GB per array), far below what would exhaust the machine.
+MAX_MEMBER_BYTES = 2 * 1024**3
+MAX_FILE_BYTES = 6 * 1024**3
+
+
+def read_members(path: Path, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """The named ``.npy`` members of the zip at ``path`` (absent ones left out), never
+    unpickling and never decompressing more than the sizes the archive and each array's
+    header declare, both checked against ``MAX_MEMBER_BYTES`` / ``MAX_FILE_BYTES`` first.
+    Other members are never read, so a small file cannot make us inflate gigabytes."""
+    out: dict[str, np.ndarray] = {}
+    with zipfile.ZipFile(path) as zf:
+        if any(n.endswith("data.pkl") for n in zf.namelist()):
+            raise NopgError(
+                "is a policy file (a torch archive), not demonstrations; nopg eval / export "
+                "take it",
+                path,
+            )
+        infos = {i.filename.removesuffix(".npy"): i for i in zf.infolist()}
+        wanted = [infos[n] for n in names if n in infos]
+        total = sum(i.file_size for i in wanted)
+        big = [i for i in wanted if i.file_size > MAX_MEMBER_BYTES]
+        if big or total > MAX_FILE_BYTES:
+            what = big[0].filename if big else "its arrays"
+            raise NopgError(
+                f"{what} would decompress to {max(total, 1) / 1024**3:.1f} GiB, over the "
+                f"limit of {MAX_MEMBER_BYTES / 1024**3:.0f} GiB per array",
+                path,
+            )
+        for info in wanted:
+            with zf.open(info) as fh:
+                out[info.filename.removesuffix(".npy")] = _read_npy(fh, info.file_size)
+    return out
+
+
+def _read_npy(fh: Any, size: int) -> np.ndarray:
+    """One ``.npy`` stream whose header must describe at most ``size`` bytes of plain data."""
+    version = np.lib.format.read_magic(fh)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+    else:
+        raise ValueError(f"unsupported .npy version {version}")
+    if dtype.hasobject:
+        raise ValueError("an array of Python objects (pickle)")
+    count = int(np.prod(shape, dtype=object))
+    nbytes = count * dtype.itemsize
+    if nbytes > size:
+        raise ValueError(f"an array header claims {nbytes} bytes in a {size}-byte member")
+    data = fh.read(nbytes)
+    if len(data) != nbytes:
+        raise EOFError("array data cut short")
+    flat = np.frombuffer(data, dtype=dtype, count=count)
+    return flat.reshape(shape, order="F" if fortran else "C").copy()
 
 
 def _parse_metadata(raw: np.ndarray, path: Path) -> dict[str, Any]:
@@ -323,6 +382,14 @@ def validate(demos: Demos, path: str | Path | None = None) -> None:
         if bad.any():
             row = int(np.argwhere(bad)[0][0])
             raise NopgError(f"'{k}' holds NaN or Inf (first at transition {row})", path)
+        huge = np.abs(arrays[k]) > MAX_MAGNITUDE
+        if huge.any():
+            row = int(np.argwhere(huge)[0][0])
+            raise NopgError(
+                f"'{k}' holds values beyond ±{MAX_MAGNITUDE:g} (first at transition {row}); "
+                "no physical recording is this large",
+                path,
+            )
     ep = demos.episode
     if ep[0] != 0 or np.any(np.diff(ep) < 0) or np.any(np.diff(ep) > 1):
         raise NopgError("'episode' must count up from 0 in steps of 1", path)
@@ -350,7 +417,16 @@ def load_many(paths: Sequence[str | Path]) -> Demos:
     """Load several files of one task and merge them, renumbering episodes."""
     if not paths:
         raise NopgError("no demonstration files given")
+    refuse_duplicates(paths)
     return merge_demos([load_demos(p) for p in paths])
+
+
+def refuse_duplicates(paths: Sequence[str | Path]) -> None:
+    """``NopgError`` if one file is given twice (under any spelling or link)."""
+    for i, p in enumerate(paths):
+        for q in paths[:i]:
+            if same_file(p, q):
+                raise NopgError(f"given twice (also as {q}): its data would count double", p)
 
 
 def merge_demos(parts: Sequence[Demos]) -> Demos:

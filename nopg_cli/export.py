@@ -44,7 +44,7 @@ from torch import Tensor, nn
 
 from nopg_cli import __version__
 from nopg_cli.errors import NopgError
-from nopg_cli.files import atomic_target, refuse_existing
+from nopg_cli.files import atomic_target, check_writable, refuse_existing, refuse_own_input
 from nopg_cli.policy import PolicyFile, PolicyNet, load_policy
 
 FORMATS = ("torchscript", "pt2", "onnx")
@@ -359,7 +359,9 @@ def parity_diff(net: PolicyNet, actions: dict[str, np.ndarray], obs: np.ndarray)
     worst = 0.0
     for key, got in actions.items():
         want = refs[key]
-        if got.shape != want.shape or got.dtype != np.float64:
+        # NaN compares False with everything, so max() would keep 0: any non-finite output
+        # (a controller commanding NaN) is an infinite difference.
+        if got.shape != want.shape or got.dtype != np.float64 or not np.isfinite(got).all():
             return float("inf")
         worst = max(worst, float(np.max(np.abs(got - want))))
     return worst
@@ -384,16 +386,17 @@ def export_policy(
         raise NopgError(f"unknown export format {fmt!r} (one of {', '.join(FORMATS)})")
     policy_path = Path(policy_path)
     target = Path(out) if out is not None else default_out(policy_path, fmt)
+    refuse_own_input(target, [policy_path])
     refuse_existing(target, force)
     pf = load_policy(policy_path, need_model=False)  # the network is all an export needs
-    if target.exists() and target.resolve() == policy_path.resolve():
-        raise NopgError("is the policy being exported; choose another --out", target)
+    check_writable(target)
     if fmt == "onnx":
         _check_onnx_available()
     meta = export_metadata(pf, policy_path, fmt)
     module = DeployedPolicy(pf.net).eval()
     # Write and check under a side name: a failed export never replaces a good file.
-    with atomic_target(target) as partial:
+    # Not holding Ctrl+C: the check runs a process for up to PARITY_TIMEOUT_S.
+    with atomic_target(target, hold_signals=False) as partial:
         WRITERS[fmt](module, partial, json.dumps(meta, sort_keys=True))
         obs = parity_observations(meta["task"])
         actions, found = run_loader(fmt, partial, obs)

@@ -95,8 +95,8 @@ class FitConfig:
         if self.precision not in PRECISIONS:
             raise NopgError(f"precision must be one of {', '.join(PRECISIONS)}")
         variant(self.variant)  # refuses an unknown name
-        if self.iterations < 0 or self.lr <= 0:
-            raise NopgError("iterations must be ≥ 0 and lr > 0")
+        if self.iterations < 0 or not 0 < self.lr < math.inf:  # `not`: NaN fails too
+            raise NopgError("iterations must be ≥ 0 and lr a positive number")
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:
             raise NopgError(f"gamma must be in [0, 1), not {self.gamma}")
         if self.init not in INITS:
@@ -105,8 +105,8 @@ class FitConfig:
             raise NopgError(f"pessimism must be in [0, 1], not {self.pessimism}")
         if self.k is not None and self.k < 1:
             raise NopgError("k must be ≥ 1")
-        if self.candidates < 1 or self.kl_delta <= 0:
-            raise NopgError("candidates must be ≥ 1 and kl_delta > 0")
+        if self.candidates < 1 or not 0 < self.kl_delta < math.inf:
+            raise NopgError("candidates must be ≥ 1 and kl_delta a positive number")
         for name in (
             "state_bandwidth",
             "action_bandwidth",
@@ -198,6 +198,22 @@ class Prepared:
     support: Support
 
 
+# Distances are taken in bandwidth units and squared: a bandwidth this many times smaller
+# than the data's magnitude overflows them (1e-300 made the KD-tree return no neighbours).
+MAX_REACH = 1e12
+
+
+def _check_reach(h: np.ndarray, x: np.ndarray, what: str, demos: Demos) -> None:
+    reach = np.abs(x).max(axis=0) / h
+    if not (np.all(np.isfinite(h)) and np.all(h > 0) and np.all(reach <= MAX_REACH)):
+        raise NopgError(
+            f"{what} bandwidths {np.asarray(h).tolist()} are too small for data of magnitude "
+            f"{np.abs(x).max(axis=0).tolist()} (at most {MAX_REACH:g} bandwidths across); "
+            "check --state-bandwidth / --action-bandwidth / the factors",
+            ", ".join(demos.files) or None,
+        )
+
+
 def prepare(
     demos: Demos,
     task: Task,
@@ -216,6 +232,15 @@ def prepare(
     if A.shape[1] != len(task_low):
         raise NopgError(
             f"actions have {A.shape[1]} dimensions, task {task.name} has {len(task_low)}"
+        )
+    slack = 1e-6 * (task_high - task_low)
+    outside = (A < task_low - slack) | (A > task_high + slack)
+    if outside.any():
+        row, dim = (int(x) for x in np.argwhere(outside)[0])
+        raise NopgError(
+            f"action {A[row, dim]:.6g} at transition {row} lies outside task {task.name}'s "
+            f"bounds [{task_low[dim]:g}, {task_high[dim]:g}]: not a recording of this task",
+            demos.files[0] if len(demos.files) == 1 else None,
         )
     low, high = policy_bounds(task, A)
     obs_dim = task.spaces()[0].shape[0]
@@ -249,6 +274,7 @@ def prepare(
     sf = _per_dim(cfg.state_factor, dS, "--state-factor")
     if sf is not None:
         h_s = h_s * sf
+    _check_reach(h_s, np.concatenate([S, demos.next_observations]), "state", demos)
     if mu0 is None:
         mu0 = task.sample_mu0(rng, cfg.mc_mu0)
     next_nb = state_neighbours(S, demos.next_observations, h_s, cfg.candidates, DTYPE)
@@ -263,6 +289,8 @@ def prepare(
         h_a = h_a * widening
     if cfg.support_bandwidth is None:
         h_support = h_support * widening**cfg.support_widening
+    _check_reach(h_a, A, "action", demos)
+    _check_reach(h_support, A, "support", demos)
     support = support_model(demos, task, cfg, h_s, h_support, gamma)
     model = build_model(
         torch.as_tensor(A, dtype=DTYPE),

@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from nopg_cli.files import atomic_target
+
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
@@ -32,6 +34,13 @@ def _figure() -> tuple[Figure, Axes]:
 
     fig = Figure(figsize=(6.4, 4.8), dpi=DPI, layout="constrained")
     return fig, fig.add_subplot()
+
+
+def _save(fig: Figure, out: Path) -> Path:
+    """Write the PNG under a side name and rename it: never a 0-byte or cut image at ``out``."""
+    with atomic_target(out) as partial:
+        fig.savefig(partial, format="png")
+    return out
 
 
 def _draw_paths(ax: Axes, paths: list[np.ndarray]) -> None:
@@ -89,8 +98,7 @@ def _map_png(
     ax.set_title(title)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right", fontsize="small", framealpha=0.7)
-    fig.savefig(out)
-    return out
+    return _save(fig, out)
 
 
 def _phase_png(out: Path, data: EvalData) -> Path:
@@ -108,8 +116,7 @@ def _phase_png(out: Path, data: EvalData) -> Path:
     ax.grid(True, alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize="small")
-    fig.savefig(out)
-    return out
+    return _save(fig, out)
 
 
 def write_pngs(directory: Path, data: EvalData) -> list[Path]:

@@ -16,9 +16,14 @@ so that ``eval`` can draw V̂(s) = ε(s)ᵀq and μ̂(s) = ε(s)ᵀμ without th
 
 from __future__ import annotations
 
+import errno
 import json
+import math
+import os
+import tempfile
 import zipfile
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -141,10 +146,35 @@ class PolicyFile:
     model: dict[str, Tensor]
 
 
+def non_finite(pf: PolicyFile) -> str | None:
+    """The name of the first weight, model array or Ĵ of ``pf`` that holds NaN or Inf."""
+    j_hat = pf.metadata.get("j_hat")
+    if j_hat is not None and not (isinstance(j_hat, (int, float)) and math.isfinite(j_hat)):
+        return "J_hat"
+    tensors = {**{f"state_dict.{k}": v for k, v in pf.net.state_dict().items()}, **pf.model}
+    for name, t in tensors.items():
+        t = torch.as_tensor(t)
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            return name
+    return None
+
+
+def refuse_non_finite(pf: PolicyFile, path: str | Path) -> None:
+    bad = non_finite(pf)
+    if bad is not None:
+        raise NopgError(
+            f"the fit produced NaN or Inf in {bad}: nothing written (check the data's "
+            "magnitudes and any bandwidth options)",
+            path,
+        )
+
+
 def save_policy(path: str | Path, pf: PolicyFile, *, overwrite: bool = False) -> Path:
-    """Write atomically; refuse to replace an existing file unless ``overwrite``."""
+    """Write atomically; refuse to replace an existing file unless ``overwrite``, and refuse
+    a policy with non-finite numbers (nothing could load it)."""
     path = Path(path)
     refuse_existing(path, overwrite)
+    refuse_non_finite(pf, path)
     blob: dict[str, Any] = {
         "format_version": torch.tensor(FORMAT_VERSION),
         "metadata": json.dumps(pf.metadata, sort_keys=True),
@@ -152,8 +182,32 @@ def save_policy(path: str | Path, pf: PolicyFile, *, overwrite: bool = False) ->
     blob.update({f"state_dict.{k}": v.detach().cpu() for k, v in pf.net.state_dict().items()})
     blob.update({f"model.{k}": torch.as_tensor(v).detach().cpu() for k, v in pf.model.items()})
     with atomic_target(path) as tmp:
-        torch.save(blob, tmp)
+        try:
+            torch.save(blob, tmp)
+        except RuntimeError as e:  # torch's writer reports a full disk as RuntimeError
+            raise OSError(errno.EIO, f"torch.save failed: {str(e).splitlines()[0]}") from None
     return path
+
+
+def save_fitted(path: str | Path, pf: PolicyFile, *, overwrite: bool = False) -> Path:
+    """``save_policy``, and if ``path`` cannot be written after all (the disk filled, another
+    fit wrote it meanwhile), save the finished fit under a rescue name and say where in the
+    ``NopgError``: minutes of fitting are never lost to a late write error."""
+    path = Path(path)
+    refuse_non_finite(pf, path)  # nothing to rescue
+    try:
+        return save_policy(path, pf, overwrite=overwrite)
+    except (OSError, NopgError) as e:
+        why = e.problem if isinstance(e, NopgError) else (e.strerror or str(e))
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    name = f"{path.stem}.rescued-{stamp}-{os.getpid()}{path.suffix}"
+    for folder in (path.parent, Path.cwd(), Path(tempfile.gettempdir())):
+        try:
+            rescued = save_policy(folder / name, pf)
+        except (OSError, NopgError):
+            continue
+        raise NopgError(f"could not write ({why}); the fitted policy is saved as {rescued}", path)
+    raise NopgError(f"could not write ({why}), nor a rescue copy anywhere", path)
 
 
 def load_policy(path: str | Path, *, need_model: bool = True) -> PolicyFile:
@@ -167,6 +221,11 @@ def load_policy(path: str | Path, *, need_model: bool = True) -> PolicyFile:
     with open(path, "rb") as fh:
         if fh.read(4) != b"PK\x03\x04":  # torch.save writes a zip archive
             raise NopgError("not a readable policy file (not a torch archive)", path)
+    if _is_demonstration_file(path):
+        raise NopgError(
+            "is a demonstration file (.npz), not a policy; fit one with: nopg fit " + str(path),
+            path,
+        )
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as e:
@@ -210,7 +269,49 @@ def load_policy(path: str | Path, *, need_model: bool = True) -> PolicyFile:
             n = model["q"].shape[0]
             if any(model[k].shape[0] != n for k in ("mu", "support_states", "support_actions")):
                 raise NopgError("corrupt policy file (model arrays of different lengths)", path)
+        pf = PolicyFile(net=net, metadata=meta, model=model)
+        _check_consistent(pf, need_model)
     except (KeyError, TypeError, ValueError, RuntimeError, json.JSONDecodeError) as e:
-        raise NopgError(f"corrupt policy file ({type(e).__name__}: {str(e)[:100]})", path) from None
+        first = (str(e).strip().splitlines() or [""])[0]
+        raise NopgError(f"corrupt policy file ({type(e).__name__}: {first[:100]})", path) from None
+    bad = non_finite(pf)
+    if bad is not None:
+        raise NopgError(f"corrupt policy file ({bad} holds NaN or Inf)", path)
     net.eval()
-    return PolicyFile(net=net, metadata=meta, model=model)
+    return pf
+
+
+def _is_demonstration_file(path: Path) -> bool:
+    """An ``.npz`` of ours (a zip whose members are ``.npy`` arrays, one of them metadata)."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return "metadata.npy" in zf.namelist()
+    except (OSError, zipfile.BadZipFile, ValueError):
+        return False
+
+
+def _check_consistent(pf: PolicyFile, need_model: bool) -> None:
+    """``ValueError`` where a (hand-edited) file's metadata disagrees with its arrays."""
+    meta, net = pf.metadata, pf.net
+    obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
+    low = np.asarray(meta["action_low"], dtype=np.float64)
+    high = np.asarray(meta["action_high"], dtype=np.float64)
+    if low.shape != (act_dim,) or high.shape != (act_dim,):
+        raise ValueError(f"action bounds of {low.size}/{high.size} values, act_dim {act_dim}")
+    if not (np.isfinite(low).all() and np.isfinite(high).all() and (low < high).all()):
+        raise ValueError("action bounds are not finite with low < high")
+    if meta["variant"] not in ("d", "s"):
+        raise ValueError(f"variant {meta['variant']!r}")
+    if not bool((net.obs_scale > 0).all()):
+        raise ValueError("an observation scale is not positive")
+    if need_model:
+        m = pf.model
+        widths = {"support_states": obs_dim, "support_actions": act_dim, "h_s": obs_dim}
+        for key, width in widths.items():
+            if m[key].shape[-1] != width:
+                raise ValueError(f"model.{key} has width {m[key].shape[-1]}, expected {width}")
+        if not (bool((m["h_s"] > 0).all()) and bool((m["h_a"] > 0).all())):
+            raise ValueError("a bandwidth is not positive")
+        gamma = float(meta["gamma"])
+        if not 0.0 < gamma < 1.0:
+            raise ValueError(f"gamma {gamma}")

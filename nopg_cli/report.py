@@ -80,11 +80,16 @@ def eval_summary(name: str, summary: dict[str, float | str | None]) -> str:
         v = summary.get(key)
         return "-" if v is None else f"{float(v):{fmt}}"
 
+    def ci(key: str, fmt: str = ".1f") -> str:
+        # One episode has no interval; "± 0.0" would claim a certain mean.
+        one = summary.get("episodes") is not None and float(summary["episodes"] or 0) < 2
+        return " (1 episode: no interval)" if one else f" ± {num(key, fmt)}"
+
     rows = []
     if "episodes" in summary:
         rows += [
             ["episodes", num("episodes", ".0f")],
-            ["return mean ± 95% CI", f"{num('return_mean')} ± {num('return_ci95')}"],
+            ["return mean ± 95% CI", f"{num('return_mean')}{ci('return_ci95')}"],
             ["return min / max", f"{num('return_min')} / {num('return_max')}"],
             [
                 "success rate",
@@ -95,7 +100,7 @@ def eval_summary(name: str, summary: dict[str, float | str | None]) -> str:
             ["mean length", num("length_mean")],
             [
                 f"discounted return (γ={num('gamma', 'g')}) ± 95% CI",
-                f"{num('discounted_mean', '.4g')} ± {num('discounted_ci95', '.2g')}",
+                f"{num('discounted_mean', '.4g')}{ci('discounted_ci95', '.2g')}",
             ],
         ]
     rows.append([f"model's J_hat (γ={num('gamma', 'g')})", num("j_hat", ".4g")])

@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from nopg_cli.files import atomic_target
+
 if TYPE_CHECKING:
     # Only for annotations: importing evaluate would pull in torch for nothing.
     import rerun as rr
@@ -317,14 +319,22 @@ def write_recording(path: Path, data: EvalData) -> Path:
     A dedicated ``RecordingStream`` (not the global one) so that calling this twice, or from a
     process that logs elsewhere, never mixes recordings.
     """
-    import rerun as rr
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    # Streamed to a side name and renamed when complete: an interrupt or a full disk never
+    # leaves a truncated recording (which `rerun rrd verify` would accept) under ``path``.
+    with atomic_target(path, hold_signals=False) as partial:
+        _stream(partial, path.stem, data)
+    return path
+
+
+def _stream(target: Path, name: str, data: EvalData) -> None:
+    import rerun as rr
+
     # A fresh recording id on each call: two evaluations opened side by side stay apart.
     rec = rr.RecordingStream(APP_ID)
-    rec.save(path)
-    rec.send_recording_name(f"{data.task}: {path.stem}")
+    rec.save(target)
+    rec.send_recording_name(f"{data.task}: {name}")
     rec.send_blueprint(build_blueprint(data))
     rec.log(
         "summary", rr.TextDocument(summary_markdown(data), media_type="text/markdown"), static=True
@@ -342,4 +352,3 @@ def write_recording(path: Path, data: EvalData) -> Path:
     # Block until every message is on disk, then close the file so the footer is written.
     rec.flush()
     rec.disconnect()
-    return path
