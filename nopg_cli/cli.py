@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import functools
+import math
 import secrets
+import signal
 import sys
+import threading
 from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
@@ -15,7 +18,7 @@ import numpy as np
 
 from nopg_cli import __version__
 from nopg_cli.errors import NopgError
-from nopg_cli.files import refuse_existing
+from nopg_cli.files import check_writable, deferred_signals, refuse_existing, refuse_own_input
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -27,6 +30,21 @@ class UserError(click.ClickException):
 
     def show(self, file: Any = None) -> None:
         click.echo(f"Error: {self.format_message()}", err=True, file=file)
+
+
+class FiniteFloat(click.FloatRange):
+    """A ``FloatRange`` that also refuses NaN and ±Inf (which compare False with any bound,
+    so a plain range lets them through)."""
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> Any:
+        rv = super().convert(value, param, ctx)
+        if not math.isfinite(rv):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return rv
+
+
+# One range for every seed: numpy, torch and gymnasium all take it as given.
+SEED = click.IntRange(0, 2**32 - 1)
 
 
 def user_errors(fn: F) -> F:
@@ -45,11 +63,34 @@ def user_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class OneLineGroup(click.Group):
+    """Usage errors (an unknown option, a value out of range) in one line too, like every
+    other error: click's default prints the usage block and a hint around it."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except click.UsageError as e:
+            where = f"nopg {ctx.invoked_subcommand}" if ctx.invoked_subcommand else "nopg"
+            raise UserError(f"{e.format_message()} (see {where} --help)") from None
+        except KeyboardInterrupt:
+            # What a command had finished is on disk (atomic writes); the rest was not written.
+            click.echo("interrupted: outputs not finished were not written", err=True)
+            ctx.exit(130)
+
+
+@click.group(cls=OneLineGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="nopg")
 def main() -> None:
     """Learn controllers from a handful of demonstrations with NOPG
     (Nonparametric Off-Policy Policy Gradient)."""
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM (a scheduler, `kill`) stops like Ctrl+C: each command saves what it has.
+        signal.signal(signal.SIGTERM, _interrupt)
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 SOURCES = ("keyboard", "script", "random", "grid")
@@ -88,7 +129,7 @@ SOURCES = ("keyboard", "script", "random", "grid")
 )
 @click.option(
     "--noise",
-    type=click.FloatRange(min=0.0),
+    type=FiniteFloat(min=0.0),
     default=None,
     help="Standard deviation σ of the Gaussian noise added to every action (then "
     "clipped to the bounds); recorded in the file. Default: the task's for keyboard "
@@ -97,7 +138,7 @@ SOURCES = ("keyboard", "script", "random", "grid")
 )
 @click.option(
     "--seed",
-    type=int,
+    type=SEED,
     default=None,
     help="Seed for the env, noise and sources; default: a fresh one, stored in the file.",
 )
@@ -109,7 +150,7 @@ SOURCES = ("keyboard", "script", "random", "grid")
 )
 @click.option(
     "--fps",
-    type=click.FloatRange(min=0.0),
+    type=FiniteFloat(min=0.0),
     default=None,
     help="Keyboard steps per second; default: the env's render fps; 0: unthrottled.",
 )
@@ -181,10 +222,12 @@ def record(
                 raise NopgError(str(e)) from None
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)
-    if not session.episodes:
+    with deferred_signals():  # a second Ctrl+C waits for the last episodes to reach the disk
+        session.flush()
+    if not session.saved:
         click.echo("nothing recorded", err=True)
         sys.exit(1)
-    click.echo(f"wrote {out}: {len(session.episodes)} episodes, {session.transitions} transitions")
+    click.echo(f"wrote {out}: {session.saved} episodes, {session.saved_transitions} transitions")
 
 
 def _require_display() -> None:
@@ -217,9 +260,10 @@ def _fps_of(task: Any, fps: float | None, source: str) -> float:
 @user_errors
 def info(files: tuple[Path, ...]) -> None:
     """Summarise demonstration FILES: episodes, transitions, returns, lengths, state ranges."""
-    from nopg_cli.demos import load_demos, merge_demos
+    from nopg_cli.demos import load_demos, merge_demos, refuse_duplicates
     from nopg_cli.report import demos_summary
 
+    refuse_duplicates(files)
     parts = [load_demos(f) for f in files]
     click.echo(demos_summary(parts, merge_demos(parts) if len(parts) > 1 else None))
 
@@ -232,7 +276,7 @@ def info(files: tuple[Path, ...]) -> None:
     default=None,
     help="Evaluation episodes  [default: the task's protocol, e.g. 20 for mountaincar]",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the start states.")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Seed of the start states.")
 @click.option(
     "--horizon",
     type=click.IntRange(min=1),
@@ -289,11 +333,13 @@ def evaluate_cmd(
     pf = load_policy(policy)
     task = get_task(pf.metadata["task"])
     pngs = ("value_map.png", "state_distribution.png", "phase_trajectories.png")
+    outputs = [] if rrd is None else [rrd]
+    outputs += [] if png_dir is None else [png_dir / name for name in pngs]
+    for target in outputs:
+        refuse_own_input(target, [policy])
+        refuse_existing(target, force)
     if rrd is not None:
-        refuse_existing(rrd, force)
-    if png_dir is not None:
-        for name in pngs:
-            refuse_existing(png_dir / name, force)
+        check_writable(rrd)
     data = build_eval_data(
         pf,
         task,
@@ -350,20 +396,20 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
 )
 @click.option(
     "--lr",
-    type=click.FloatRange(min=0, min_open=True),
+    type=FiniteFloat(min=0, min_open=True),
     default=1e-2,
     show_default=True,
     help="Adam learning rate.",
 )
 @click.option(
     "--gamma",
-    type=float,
+    type=FiniteFloat(0.0, 1.0, max_open=True),
     default=None,
     help="Discount factor  [default: the task's, from the thesis]",
 )
 @click.option(
     "--seed",
-    type=int,
+    type=SEED,
     default=0,
     show_default=True,
     help="Seed: the same seed gives the same policy on CPU.",
@@ -391,7 +437,7 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
 )
 @click.option(
     "--kl-delta",
-    type=click.FloatRange(min=0, min_open=True),
+    type=FiniteFloat(min=0, min_open=True),
     default=0.01,
     show_default=True,
     help="Mean per-row KL allowed for sparsification (Eq. 51).",
@@ -423,7 +469,7 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
 )
 @click.option(
     "--pessimism",
-    type=click.FloatRange(0.0, 1.0),
+    type=FiniteFloat(0.0, 1.0),
     default=1.0,
     show_default=True,
     help="How much of a row's mass the model gives, where the data do not support the "
@@ -464,17 +510,20 @@ def fit(
     """Learn a policy from demonstration FILES (one task) with NOPG.
 
     Bandwidths and the sparsity k are chosen automatically; the progress bar shows the
-    model's return estimate J and k. Ctrl+C stops and saves the policy so far.
+    model's return estimate J and k. Ctrl+C (or SIGTERM) during the updates stops and saves
+    the policy so far; during the preparation before them it stops with nothing written.
     """
     from nopg_cli.demos import load_many
     from nopg_cli.fit import FitConfig, run_fit
-    from nopg_cli.policy import save_policy
+    from nopg_cli.policy import save_fitted
     from nopg_cli.tasks import get_task
 
     demos = load_many(files)
     task = get_task(demos.task)
     out = out or Path("policies") / f"{task.name.replace('/', '_')}-nopg-{variant}.pt"
+    refuse_own_input(out, files)
     refuse_existing(out, force)
+    check_writable(out)  # before minutes of fitting, not after
     if device == "cuda":
         import torch
 
@@ -498,8 +547,12 @@ def fit(
         pessimism=pessimism,
         support_bandwidth=_floats(support_bandwidth),
     )
-    pf, state = run_fit(demos, task, cfg, progress=not quiet)
-    save_policy(out, pf, overwrite=force)  # re-checked: another fit may have written it
+    try:
+        pf, state = run_fit(demos, task, cfg, progress=not quiet)
+    except KeyboardInterrupt:
+        click.echo("interrupted before the first policy update: nothing to save", err=True)
+        sys.exit(130)
+    save_fitted(out, pf, overwrite=force)
     m = pf.metadata
     click.echo(
         f"wrote {out}: NOPG-{variant.upper()} on {m['n']} transitions, "

@@ -241,7 +241,7 @@ def test_existing_output_needs_force(cli, policies, tmp_path):
 def test_refuses_to_overwrite_the_policy_itself(cli, policies, tmp_path):
     policy = copy_policy(policies["d"], tmp_path)
     before = policy.read_bytes()
-    assert "policy" in one_line_error(cli("export", policy, "--out", policy, "--force"))
+    assert "input" in one_line_error(cli("export", policy, "--out", policy, "--force"))
     assert policy.read_bytes() == before
 
 
