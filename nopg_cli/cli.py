@@ -338,8 +338,7 @@ def evaluate_cmd(
     for target in outputs:
         refuse_own_input(target, [policy])
         refuse_existing(target, force)
-    if rrd is not None:
-        check_writable(rrd)
+        check_writable(target)  # before the rollouts, not after
     data = build_eval_data(
         pf,
         task,
@@ -396,7 +395,7 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
 )
 @click.option(
     "--lr",
-    type=FiniteFloat(min=0, min_open=True),
+    type=FiniteFloat(0, 1, min_open=True),  # Adam's step per weight; above 1 it only diverges
     default=1e-2,
     show_default=True,
     help="Adam learning rate.",

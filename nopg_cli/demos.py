@@ -67,6 +67,9 @@ REQUIRED_METADATA = (
 )
 # Kernels square distances: beyond this, float64 (and float32 far sooner) loses them.
 MAX_MAGNITUDE = 1e9
+# Distances are taken in bandwidth units and squared: a bandwidth this many times smaller
+# than the data's magnitude overflows them (1e-300 made the KD-tree return no neighbours).
+MAX_REACH = 1e12
 # Chained states are copied, not recomputed, so they match exactly; the slack only forgives
 # files written by other tools in float32.
 _CHAIN_ATOL = 1e-6

@@ -204,7 +204,8 @@ def support_off_data(pf: PolicyFile, seed: int = 0) -> float | None:
     """``objective.off_data_share`` of the stored policy, recomputed from the policy file
     with the fit's support measure (None for files written before it existed)."""
     m, meta = pf.model, pf.metadata
-    if "support" not in meta or "mu0_states" not in m or "support_terminated" not in m:
+    needs = ("mu0_states", "support_terminated", "support_next_states")
+    if "support" not in meta or any(k not in m for k in needs):
         return None
     sp = meta["support"]
     h = torch.as_tensor(sp["h"], dtype=torch.float64)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import sys
 from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from typing import Any
@@ -13,7 +14,7 @@ import torch
 from tqdm import tqdm
 
 from nopg_cli import __version__
-from nopg_cli.demos import Demos
+from nopg_cli.demos import MAX_MAGNITUDE, MAX_REACH, Demos
 from nopg_cli.errors import NopgError
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_actions
 from nopg_cli.nopg.neighbours import state_neighbours
@@ -198,12 +199,13 @@ class Prepared:
     support: Support
 
 
-# Distances are taken in bandwidth units and squared: a bandwidth this many times smaller
-# than the data's magnitude overflows them (1e-300 made the KD-tree return no neighbours).
-MAX_REACH = 1e12
-
-
 def _check_reach(h: np.ndarray, x: np.ndarray, what: str, demos: Demos) -> None:
+    if not np.all(h <= MAX_MAGNITUDE):  # squared in the kernels; no data are this wide
+        raise NopgError(
+            f"{what} bandwidths {np.asarray(h).tolist()} are beyond {MAX_MAGNITUDE:g}; check "
+            "--state-bandwidth / --action-bandwidth / the factors",
+            ", ".join(demos.files) or None,
+        )
     reach = np.abs(x).max(axis=0) / h
     if not (np.all(np.isfinite(h)) and np.all(h > 0) and np.all(reach <= MAX_REACH)):
         raise NopgError(
@@ -505,6 +507,8 @@ def optimise(
     guard = AscentGuard(prep, cfg.lr) if up.model.pessimistic else None
     # disable=None: a bar on a terminal, silence in logs and pipes (make demo, CI).
     bar = tqdm(range(cfg.iterations), disable=None if progress else True, desc=desc, unit="it")
+    if progress and bar.disable:  # no bar (a log, a pipe): one line says where the fit is
+        tqdm.write(f"{desc}: {cfg.iterations} updates; Ctrl+C now stops and saves", file=sys.stderr)
     try:
         for it in bar:
             recheck = cfg.k is None and cfg.recheck_every and (it + 1) % cfg.recheck_every == 0
@@ -581,7 +585,10 @@ def run_fit(
     meta = _metadata(demos, task, cfg, prep, k, state, final.j_hat, low, high)
     meta["selection"] = info  # starts tried, and which fit's policy was kept, with Ĵs
     meta["truncation_bound"] = bounds
-    meta["support"], warnings = trust_checks(demos, task, cfg, prep, net, k, final)
+    # After Ctrl+C the user wants the policy now: the two extra models are skipped.
+    meta["support"], warnings = trust_checks(
+        demos, task, cfg, prep, net, k, final, sensitivity=state.stop_reason != "interrupted"
+    )
     meta["warnings"] += warnings
     snapshot = {
         "support_states": torch.as_tensor(demos.observations, dtype=DTYPE),
@@ -603,7 +610,14 @@ WORST_TOLERANCE = 0.01  # of the span between the worst and the best return the 
 
 
 def trust_checks(
-    demos: Demos, task: Task, cfg: FitConfig, prep: Prepared, net: PolicyNet, k: int, ev: Evaluation
+    demos: Demos,
+    task: Task,
+    cfg: FitConfig,
+    prep: Prepared,
+    net: PolicyNet,
+    k: int,
+    ev: Evaluation,
+    sensitivity: bool = True,
 ) -> tuple[dict[str, Any], list[str]]:
     """The fitted policy's support metadata and the warnings that say where its Ĵ cannot be
     trusted: visits off the data, Ĵ at the worst return, Ĵ resting on the state bandwidth
@@ -619,7 +633,7 @@ def trust_checks(
             f"return the data allow ({worst:.4g}): it found no policy that does better on "
             "these data (record demonstrations that reach the goal from more states)"
         )
-    if prep.model.pessimistic and math.isfinite(ev.j_hat):
+    if sensitivity and prep.model.pessimistic and math.isfinite(ev.j_hat):
         alt = bandwidth_sensitivity(demos, task, cfg, prep, net, k)
         meta["j_hat_state_bandwidth"] = alt
         factor = min(alt, key=lambda f: alt[f])

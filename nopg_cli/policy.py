@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from nopg_cli.demos import MAX_MAGNITUDE, MAX_REACH
 from nopg_cli.errors import NopgError
 from nopg_cli.files import atomic_target, refuse_existing
 
@@ -249,6 +250,9 @@ def load_policy(path: str | Path, *, need_model: bool = True) -> PolicyFile:
         meta = json.loads(blob["metadata"])
         state = {k[len("state_dict.") :]: v for k, v in blob.items() if k.startswith("state_dict.")}
         model = {k[len("model.") :]: v for k, v in blob.items() if k.startswith("model.")}
+        odd = [k for k, v in {**state, **model}.items() if not isinstance(v, torch.Tensor)]
+        if odd or not isinstance(meta, dict):
+            raise ValueError(f"{odd[0] if odd else 'metadata'} is not what a policy holds")
         low = np.asarray(meta["action_low"], dtype=np.float64)
         high = np.asarray(meta["action_high"], dtype=np.float64)
         net = PolicyNet(
@@ -266,9 +270,6 @@ def load_policy(path: str | Path, *, need_model: bool = True) -> PolicyFile:
             missing += [f"model.{k}" for k in REQUIRED_MODEL if k not in model]
             if missing:
                 raise NopgError(f"corrupt policy file (missing {', '.join(missing)})", path)
-            n = model["q"].shape[0]
-            if any(model[k].shape[0] != n for k in ("mu", "support_states", "support_actions")):
-                raise NopgError("corrupt policy file (model arrays of different lengths)", path)
         pf = PolicyFile(net=net, metadata=meta, model=model)
         _check_consistent(pf, need_model)
     except (KeyError, TypeError, ValueError, RuntimeError, json.JSONDecodeError) as e:
@@ -290,9 +291,55 @@ def _is_demonstration_file(path: Path) -> bool:
         return False
 
 
+def _number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _numbers(x: Any) -> bool:
+    return isinstance(x, list) and all(_number(v) for v in x)
+
+
+# The metadata that eval, export and the reports read, and what each must be: a hand-edited
+# (or fuzzed) file is refused at load, not deep inside an evaluation.
+METADATA_TYPES: dict[str, Any] = {
+    "task": lambda x: isinstance(x, str),
+    "obs_dim": lambda x: isinstance(x, int) and not isinstance(x, bool) and x >= 1,
+    "act_dim": lambda x: isinstance(x, int) and not isinstance(x, bool) and x >= 1,
+    "action_low": _numbers,
+    "action_high": _numbers,
+    "gamma": _number,
+    "j_hat": _number,
+    "candidates": lambda x: isinstance(x, int) and not isinstance(x, bool) and x >= 1,
+    "state_labels": lambda x: isinstance(x, list) and all(isinstance(v, str) for v in x),
+    "history": lambda x: (
+        isinstance(x, list)
+        and all(isinstance(e, dict) and all(_number(v) for v in e.values()) for e in x)
+    ),
+    "config": lambda x: (
+        isinstance(x, dict)
+        and (
+            "mc_policy" not in x
+            or isinstance(x["mc_policy"], int)
+            and not isinstance(x["mc_policy"], bool)
+            and 1 <= x["mc_policy"] <= 1000
+        )
+    ),
+    "support": lambda x: (
+        isinstance(x, dict)
+        and _numbers(x.get("h"))
+        and all(_number(x.get(k)) for k in ("log_tau", "width", "pessimism", "halt_value"))
+        and all(_number(x[k]) for k in ("log_tau_start", "top_value") if k in x)
+        and (x.get("off_data") is None or _number(x["off_data"]))
+    ),
+}
+
+
 def _check_consistent(pf: PolicyFile, need_model: bool) -> None:
     """``ValueError`` where a (hand-edited) file's metadata disagrees with its arrays."""
     meta, net = pf.metadata, pf.net
+    for key, ok in METADATA_TYPES.items():
+        if key in meta and not ok(meta[key]):
+            raise ValueError(f"metadata {key!r} is {str(meta[key])[:40]!r}")
     obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
     low = np.asarray(meta["action_low"], dtype=np.float64)
     high = np.asarray(meta["action_high"], dtype=np.float64)
@@ -306,12 +353,37 @@ def _check_consistent(pf: PolicyFile, need_model: bool) -> None:
         raise ValueError("an observation scale is not positive")
     if need_model:
         m = pf.model
-        widths = {"support_states": obs_dim, "support_actions": act_dim, "h_s": obs_dim}
-        for key, width in widths.items():
-            if m[key].shape[-1] != width:
-                raise ValueError(f"model.{key} has width {m[key].shape[-1]}, expected {width}")
+        n = int(m["q"].shape[0]) if m["q"].ndim == 1 else -1
+        shapes = {
+            "support_states": (n, obs_dim),
+            "support_actions": (n, act_dim),
+            "support_next_states": (n, obs_dim),
+            "q": (n,),
+            "mu": (n,),
+            "h_s": (obs_dim,),
+            "h_a": (act_dim,),
+            "support_terminated": (n,),
+            "mu0_states": (None, obs_dim),
+        }
+        for key, want in shapes.items():
+            if key not in m:
+                continue  # the optional ones (older files); REQUIRED_MODEL is checked above
+            got = tuple(m[key].shape)
+            if len(got) != len(want) or any(
+                w is not None and g != w for g, w in zip(got, want, strict=True)
+            ):
+                raise ValueError(f"model.{key} has shape {got}, expected {want}")
+        if n < 1:
+            raise ValueError("the model holds no transitions")
+        for key, t in m.items():  # (bandwidths included: fit refuses them beyond this too)
+            if t.is_floating_point() and t.numel() and float(t.abs().max()) > MAX_MAGNITUDE:
+                raise ValueError(f"model.{key} holds values beyond ±{MAX_MAGNITUDE:g}")
+        for h, x in (("h_s", "support_states"), ("h_a", "support_actions")):
+            reach = m[x].abs().amax(dim=0) / m[h]
+            if not bool((reach <= MAX_REACH).all()):
+                raise ValueError(f"model.{h} is too small for the model's states and actions")
         if not (bool((m["h_s"] > 0).all()) and bool((m["h_a"] > 0).all())):
             raise ValueError("a bandwidth is not positive")
         gamma = float(meta["gamma"])
-        if not 0.0 < gamma < 1.0:
+        if not 0.0 <= gamma < 1.0:
             raise ValueError(f"gamma {gamma}")

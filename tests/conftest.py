@@ -17,11 +17,26 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from click.testing import CliRunner, Result  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
 
 from nopg_cli.cli import main  # noqa: E402
 from nopg_cli.demos import Demos, EpisodeBuffer, from_episodes, make_metadata  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
+
+# Generated-input tests (test_fuzz.py): a small derandomised budget for CI, the same cases on
+# every run; `--hypothesis-profile=long` for a real search.
+_SLOW_OK = [HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
+settings.register_profile(
+    "ci", max_examples=12, deadline=None, derandomize=True, suppress_health_check=_SLOW_OK
+)
+settings.register_profile("long", max_examples=400, deadline=None, suppress_health_check=_SLOW_OK)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # Runs after hypothesis' own option handling: "ci" unless a profile was asked for.
+    if not config.getoption("hypothesis_profile", None):
+        settings.load_profile("ci")
 
 
 def synthetic_demos(
@@ -92,19 +107,19 @@ def cli() -> Callable[..., Result]:
 
 
 def subprocess_env(**overrides: str) -> dict[str, str]:
-    """Environment for ``[sys.executable, "-m", "nopg_cli.cli", ...]`` from the source tree."""
+    """Environment for ``[sys.executable, "-m", "nopg_cli", ...]`` from the source tree."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
     env.update(overrides)
     return env
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def nopg_process() -> Callable[..., tuple[list[str], dict[str, str]]]:
     """``(argv, env)`` to run ``nopg ARGS`` as a real subprocess from the source tree."""
 
     def make(*args: str | os.PathLike[str], **env: str) -> tuple[list[str], dict[str, str]]:
-        argv = [sys.executable, "-m", "nopg_cli.cli", *(str(a) for a in args)]
+        argv = [sys.executable, "-m", "nopg_cli", *(str(a) for a in args)]
         return argv, subprocess_env(**env)
 
     return make

@@ -20,8 +20,8 @@ import torch
 
 from nopg_cli import demos as demos_mod
 from nopg_cli.demos import load_demos, save_demos
-from nopg_cli.export import parity_diff
 from nopg_cli.errors import NopgError
+from nopg_cli.export import parity_diff
 from nopg_cli.files import atomic_target
 from nopg_cli.policy import load_policy, save_policy
 from tests.conftest import synthetic_demos

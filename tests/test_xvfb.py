@@ -153,3 +153,44 @@ def test_record_in_a_real_window(tmp_path, display, nopg_process):
     dv = d.next_observations[:, 1] - v + 0.0025 * np.cos(3 * x)
     np.testing.assert_allclose(dv, 0.0015 * a, atol=1e-6)
     assert d.truncated[-1] and not d.terminated.any()  # kept with n, far from the flag
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM", "SIGKILL"])
+def test_keyboard_recording_survives_signals(tmp_path, display, nopg_process, sig):
+    """One episode kept with n, a second one being driven when the signal comes: the kept
+    one is on disk, and what the recorder printed (INT, TERM) is what the file holds."""
+    import signal as signals
+
+    out = tmp_path / "sig.npz"
+    argv, env = nopg_process("record", "mountaincar", "--episodes", "5", "--seed", "0",
+                             "--out", out, DISPLAY=display, SDL_VIDEODRIVER="x11")  # fmt: skip
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        window = _wait(
+            f"a window titled {WINDOW_TITLE!r}",
+            lambda: proc.poll() is None and _find_window(display, WINDOW_TITLE),
+        )
+        _xdotool(display, "mousemove", "--window", window, "100", "100")
+        _xdotool(display, "windowfocus", "--sync", window)
+        _xdotool(display, "keydown", "Right")
+        time.sleep(0.5)
+        _xdotool(display, "keyup", "Right")
+        _xdotool(display, "key", "n")  # keep the first episode
+        _wait("the first episode on disk", out.exists)
+        _xdotool(display, "keydown", "Left")  # driving the second one
+        time.sleep(0.5)
+        proc.send_signal(getattr(signals, sig))
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert b"Traceback" not in stderr, stderr.decode()
+    d = load_demos(out)
+    assert d.n_episodes == 1  # the kept one; the one being driven was never finished
+    if sig == "SIGKILL":
+        assert proc.returncode == -signals.SIGKILL
+    else:
+        assert proc.returncode == 0, stderr.decode()
+        assert f"wrote {out}: 1 episodes" in stdout.decode()
+    assert not list(tmp_path.glob(".*partial*")) or sig == "SIGKILL"

@@ -85,7 +85,7 @@ class KeyboardRecorder:
                     break
                 if cmd in ("keep", "discard"):
                     if cmd == "keep":
-                        self.session.keep(ep)
+                        self.session.keep(ep, now=True)
                     obs, ep, ret = self.task.reset(self.env, self.rng), EpisodeBuffer(), 0.0
                     continue
                 key_action = self.keymap.action(self.held)
@@ -99,7 +99,7 @@ class KeyboardRecorder:
                 obs, ret = nxt, ret + float(reward)
                 self._draw(ep, ret, None)
                 if term or trunc:
-                    self.session.keep(ep)  # on disk before the person decides anything
+                    self.session.keep(ep, now=True)  # on disk before the person decides anything
                     # The end screen comes after the last episode too, so it can be re-recorded.
                     choice = self._end_screen(ep, ret, clock)
                     if choice == "discard":

@@ -56,12 +56,12 @@ class Session:
         self.saved = 0  # episodes in the file on disk
         self._next_save = 0.0  # monotonic time before which an automatic save waits
 
-    def keep(self, episode: EpisodeBuffer, *, save: bool = True) -> None:
-        """Add a finished episode; write the file now if ``save`` and it is due (see
-        ``SAVE_SPACING``), else at the next due save or ``flush``."""
+    def keep(self, episode: EpisodeBuffer, *, save: bool = True, now: bool = False) -> None:
+        """Add a finished episode; write the file if ``now``, or if ``save`` and a save is
+        due (``SAVE_SPACING``); otherwise the next due save or ``flush`` writes it."""
         if len(episode):
             self.episodes.append(episode)
-            if save and time.monotonic() >= self._next_save:
+            if now or (save and time.monotonic() >= self._next_save):
                 self.save()
 
     def discard_last(self) -> None:

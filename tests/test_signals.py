@@ -1,0 +1,175 @@
+"""SIGINT, SIGTERM and SIGKILL at seeded random moments of every writer, as real processes.
+
+After each: every file under a final name is complete and loads; every episode ``record``
+reported as saved is in its file; an interrupted ``fit`` either saved a policy that loads
+(signal during the updates) or wrote nothing and said so (during the preparation); SIGINT
+and SIGTERM leave no temporary files. The keyboard source's signals are in test_xvfb.py.
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nopg_cli.demos import load_demos
+from nopg_cli.policy import load_policy
+
+SIGNALS = [signal.SIGINT, signal.SIGTERM, signal.SIGKILL]
+RNG = np.random.default_rng(13)  # the moments are random but the same on every run
+REPO = Path(__file__).resolve().parent.parent
+# Before the interpreter runs nopg_cli.__main__ (about 0.1 s) no handler of ours exists yet;
+# a signal there ends Python's startup, which no program can handle.
+STARTED = 0.5
+
+
+def start(nopg_process, *args) -> subprocess.Popen:
+    argv, env = nopg_process(*args)
+    return subprocess.Popen(
+        argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO
+    )
+
+
+def wait_for(proc: subprocess.Popen, check, what: str, timeout: float = 180.0) -> None:
+    """Poll ``check`` while the process runs; a guard against hanging, not a timing test."""
+    deadline = time.monotonic() + timeout
+    while not check():
+        assert proc.poll() is None, f"exited before {what}: {proc.communicate()}"
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.01)
+
+
+def stop(proc: subprocess.Popen, sig: int, delay: float) -> tuple[str, str]:
+    time.sleep(delay)
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    out, err = proc.communicate(timeout=300)
+    assert "Traceback" not in err, err
+    return out, err
+
+
+def no_partials(folder: Path, sig: int) -> None:
+    if sig != signal.SIGKILL:  # SIGKILL's are removed by the next write (test_faults)
+        assert not list(folder.glob(".*partial*")), list(folder.iterdir())
+
+
+@pytest.mark.parametrize("sig", SIGNALS, ids=lambda s: signal.Signals(s).name)
+@pytest.mark.parametrize(
+    "source, how",
+    [
+        ("script", ["mountaincar", "--episodes", "200"]),
+        ("random", ["pendulum", "--samples", "200000"]),
+        ("grid", ["pendulum", "--grid", "120x120x4"]),
+    ],
+)
+def test_record(tmp_path, nopg_process, source, how, sig):
+    out = tmp_path / "d.npz"
+    proc = start(nopg_process, "record", how[0], "--source", source, *how[1:], "--seed", "3",
+                 "--out", out)  # fmt: skip
+    if source != "grid":
+        wait_for(proc, out.exists, "the first save")
+        delay = RNG.uniform(0.0, 1.5)
+    else:  # it writes once, at the end: any moment after the interpreter reached our code
+        delay = RNG.uniform(STARTED, 3.0)
+    stdout, stderr = stop(proc, sig, float(delay))
+    no_partials(tmp_path, sig)
+    said = re.search(r"wrote .*: (\d+) episodes", stdout)
+    if sig == signal.SIGKILL:
+        assert proc.returncode == -signal.SIGKILL and said is None
+    else:  # 1: stopped before the first episode; 130: before recording began
+        assert proc.returncode in (0, 1, 130), stderr
+        assert (said is not None) == (proc.returncode == 0), stdout
+        if proc.returncode == 1:
+            assert "nothing recorded" in stderr
+    if said is not None:
+        assert load_demos(out).n_episodes == int(said.group(1)) > 0
+    elif out.exists():
+        assert load_demos(out).n_episodes > 0  # whole, whatever moment the kill came
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory, nopg_process) -> Path:
+    out = tmp_path_factory.mktemp("sig") / "demo.npz"
+    proc = start(nopg_process, "record", "mountaincar", "--source", "script", "--episodes",
+                 "2", "--seed", "0", "--out", out)  # fmt: skip
+    assert proc.wait(timeout=300) == 0
+    return out
+
+
+@pytest.mark.parametrize("sig", SIGNALS, ids=lambda s: signal.Signals(s).name)
+@pytest.mark.parametrize("phase", ["preparation", "updates"])
+def test_fit(tmp_path, nopg_process, demo, phase, sig):
+    out = tmp_path / "p.pt"
+    proc = start(nopg_process, "fit", demo, "--out", out, "--iterations", "100000")
+    if phase == "updates":
+        # Read stderr up to the line that says the updates began; then signal in them.
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            if "Ctrl+C now stops and saves" in line:
+                break
+        else:
+            pytest.fail(f"no update began: {proc.communicate()}")
+    delay = RNG.uniform(0.0, 1.0) if phase == "updates" else RNG.uniform(STARTED, 4.0)
+    stdout, stderr = stop(proc, sig, float(delay))
+    no_partials(tmp_path, sig)
+    if sig == signal.SIGKILL:
+        assert proc.returncode == -signal.SIGKILL
+        assert not out.exists()  # written only at the end
+    elif phase == "updates":
+        assert proc.returncode == 0, stderr
+        assert "stopped early: interrupted" in stderr
+        assert load_policy(out).metadata["stop_reason"] == "interrupted"
+    else:  # the signal may land before or after the first update: each ends cleanly
+        assert proc.returncode in (0, 130), stderr
+        assert out.exists() == (proc.returncode == 0)
+        if out.exists():
+            load_policy(out)
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory, nopg_process, demo) -> Path:
+    out = tmp_path_factory.mktemp("sig") / "p.pt"
+    proc = start(nopg_process, "fit", demo, "--out", out, "--iterations", "5", "--quiet")
+    assert proc.wait(timeout=300) == 0
+    return out
+
+
+@pytest.mark.parametrize("sig", SIGNALS, ids=lambda s: signal.Signals(s).name)
+def test_eval_rrd_and_png(tmp_path, nopg_process, policy, sig):
+    rrd, png = tmp_path / "e.rrd", tmp_path / "png"
+    proc = start(nopg_process, "eval", policy, "--rrd", rrd, "--png", png)
+    stdout, stderr = stop(proc, sig, float(RNG.uniform(STARTED, 8.0)))
+    no_partials(tmp_path, sig)
+    if png.exists():
+        no_partials(png, sig)
+    if proc.returncode == 0:
+        assert rrd.exists() and len(list(png.glob("*.png"))) >= 2
+    if rrd.exists():
+        verify = subprocess.run(
+            [str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
+            capture_output=True,
+            text=True,
+        )
+        assert verify.returncode == 0, verify.stderr
+    for p in png.glob("*.png") if png.exists() else []:
+        from matplotlib.image import imread
+
+        assert imread(p).ndim == 3
+
+
+@pytest.mark.parametrize("sig", SIGNALS, ids=lambda s: signal.Signals(s).name)
+def test_export(tmp_path, nopg_process, policy, sig):
+    out = tmp_path / "p.ts.pt"
+    proc = start(nopg_process, "export", policy, "--out", out)
+    stdout, stderr = stop(proc, sig, float(RNG.uniform(STARTED, 6.0)))
+    no_partials(tmp_path, sig)
+    assert out.exists() == (proc.returncode == 0) or sig == signal.SIGKILL
+    if out.exists():
+        torch.jit.load(str(out))
