@@ -31,6 +31,7 @@ from nopg_cli.nopg.support import (
     reference_log_tau,
 )
 from nopg_cli.nopg.variants import variant
+from nopg_cli.optim import Adam
 from nopg_cli.policy import PolicyFile, PolicyNet, clone_actions, make_policy
 from nopg_cli.tasks import Task
 
@@ -378,7 +379,7 @@ class Updater:
         self.mu0_states = prep.mu0_states.to(self.device)
         self.variant = variant(cfg.variant)  # chosen once: NOPG-D or NOPG-S
         self.draws = Draws(cfg, n, len(prep.mu0_states), len(prep.action_low))
-        self.opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        self.opt = Adam(net.parameters(), lr=cfg.lr)
         self.precond = SkeletonILU()
         self.warm = WarmStarts()
 
@@ -410,7 +411,7 @@ class Updater:
 
     def restart(self, lr: float) -> None:
         """A fresh Adam at ``lr`` and no warm starts (after ``AscentGuard`` moved θ back)."""
-        self.opt = torch.optim.Adam(self.net.parameters(), lr=lr)
+        self.opt = Adam(self.net.parameters(), lr=lr)
         self.warm = WarmStarts()
 
     def step(self, ev: Evaluation) -> None:

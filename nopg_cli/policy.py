@@ -34,6 +34,7 @@ from torch import Tensor, nn
 from nopg_cli.demos import MAX_MAGNITUDE, MAX_REACH
 from nopg_cli.errors import NopgError
 from nopg_cli.files import atomic_target, refuse_existing
+from nopg_cli.optim import Adam
 
 FORMAT_VERSION = 1
 HIDDEN = 50
@@ -129,7 +130,7 @@ def clone_actions(
     high = (net.centre + net.half_range).detach().numpy()
     o = torch.as_tensor(obs, dtype=torch.float64)
     a = torch.as_tensor(np.clip(actions, low, high), dtype=torch.float64)
-    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    opt = Adam(net.parameters(), lr=lr)
     for _ in range(steps):
         opt.zero_grad()
         loss = ((net(o) - a) ** 2).mean()

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 
-from nopg_cli.demos import from_episodes, load_demos
+from nopg_cli.demos import from_episodes, load_demos, save_demos
 from nopg_cli.errors import NopgError
 from nopg_cli.evaluate import policy_actions, rollout
 from nopg_cli.fit import FitConfig, run_fit
@@ -456,3 +459,48 @@ def test_pessimistic_fit_reports_its_bandwidth_sensitivity(tmp_path, monkeypatch
     )
     eq34, _ = run_fit(demos, task, FitConfig(iterations=3, pessimism=0.0), progress=False)
     assert "j_hat_state_bandwidth" not in eq34.metadata["support"]
+
+
+def test_our_adam_moves_weights_bit_for_bit_like_torchs():
+    from nopg_cli.optim import Adam
+
+    torch.manual_seed(0)
+    a = torch.nn.Sequential(torch.nn.Linear(3, 5), torch.nn.Tanh(), torch.nn.Linear(5, 2)).double()
+    b = copy.deepcopy(a)
+    ours, theirs = Adam(a.parameters(), lr=0.01), torch.optim.Adam(b.parameters(), lr=0.01)
+    x = torch.randn(7, 3, dtype=torch.float64)
+    for step in range(60):
+        if step == 30:  # AscentGuard halves the rate mid-fit
+            ours.lr = theirs.param_groups[0]["lr"] = 0.005
+        for net, opt in ((a, ours), (b, theirs)):
+            opt.zero_grad()
+            loss = (
+                (net(x) ** 2).sum() if step % 7 else net[2](torch.tanh(x @ net[0].weight.T)).sum()
+            )
+            loss.backward()
+            if step % 5 == 0:
+                net[0].bias.grad = None  # a tensor without a gradient this step
+            opt.step()
+    for p, q in zip(a.parameters(), b.parameters(), strict=True):
+        assert torch.equal(p, q)
+
+
+def test_a_fit_never_imports_the_compiler_stack(tmp_path):
+    """torch.optim's optimizers import torch._dynamo (seconds) on first use; a fit must not."""
+    from tests.conftest import subprocess_env, synthetic_demos
+
+    demo = save_demos(tmp_path / "d.npz", synthetic_demos())
+    code = (
+        "import sys\n"
+        "from click.testing import CliRunner\n"
+        "from nopg_cli.cli import main\n"
+        f"r = CliRunner().invoke(main, ['fit', {str(demo)!r}, '--out', {str(tmp_path / 'p.pt')!r},"
+        " '--iterations', '3', '--quiet'])\n"
+        "assert r.exit_code == 0, r.output\n"
+        "print('torch._dynamo' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=subprocess_env(), capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
