@@ -405,3 +405,28 @@ def test_terminal_rows_do_not_disable_k_star():
     kl = mean_kl_per_k(eps)
     assert torch.isfinite(kl).all()
     assert choose_k(eps, 0.2) == 1
+
+
+@pytest.mark.parametrize("block", [(0, 2), (2, 3)])
+def test_block_scores_are_heldout_logliks_per_factor(block):
+    """CV's batched sweep gives each factor the likelihood ``heldout_loglik`` gives it."""
+    from nopg_cli.nopg.bandwidth import (
+        CV_FACTORS,
+        block_scores,
+        floor_bandwidths,
+        heldout_loglik,
+    )
+
+    rng = np.random.default_rng(4)
+    x = np.column_stack(
+        [rng.normal(size=300), rng.uniform(size=300), rng.choice([-1.0, 0, 1], 300)]
+    )
+    base = floor_bandwidths(silverman(x), x)
+    factors = np.array([0.7, 0.7, 1.2])
+    folds = rng.permutation(np.arange(300) % 5)
+    got = block_scores(x, base, factors, block, folds)
+    for t, f in enumerate(CV_FACTORS):
+        trial = factors.copy()
+        trial[block[0] : block[1]] = f
+        want = heldout_loglik(x, floor_bandwidths(base * trial, x), folds)
+        assert got[t] == pytest.approx(want, rel=1e-12, abs=1e-12)

@@ -18,6 +18,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -58,6 +60,44 @@ def heldout_loglik(x: np.ndarray, h: np.ndarray, folds: np.ndarray) -> float:
     return total / len(x)
 
 
+def block_scores(
+    x: np.ndarray, base: np.ndarray, factors: np.ndarray, block: tuple[int, int], folds: np.ndarray
+) -> np.ndarray:
+    """(len(CV_FACTORS),) ``heldout_loglik`` of each factor on columns ``block`` of x (n, d),
+    the other columns at ``base * factors`` (floored as ``floor_bandwidths`` does).
+
+    The same likelihoods as calling ``heldout_loglik`` per factor, at a fraction of its cost:
+    the pairwise differences and the other columns' squared distances are computed once per
+    chunk, not once per factor (30 factors). Only the summation order of the squared
+    distances differs (the block's columns are added last), a last-bit change; the factors
+    chosen on the benchmarks' data are the same (``tests/test_nopg_math.py``).
+    """
+    a, b = block
+    xt = torch.as_tensor(x, dtype=torch.float64)
+    d = x.shape[1]
+    rest = np.r_[0:a, b:d]
+    h_now = torch.as_tensor(floor_bandwidths(base * factors, x), dtype=torch.float64)
+    trials = []
+    for f in CV_FACTORS:
+        trial = factors.copy()
+        trial[a:b] = f
+        trials.append(torch.as_tensor(floor_bandwidths(base * trial, x), dtype=torch.float64))
+    const = [float(torch.log(h).sum()) + 0.5 * d * math.log(2 * math.pi) for h in trials]
+    scores = np.zeros(len(CV_FACTORS))
+    for f in np.unique(folds):
+        test, train = xt[folds == f], xt[folds != f]
+        log_m = np.log(len(train))
+        for chunk in torch.split(test, 256):
+            diff = chunk[:, None, :] - train[None, :, :]  # (c, m, d)
+            z = diff[..., rest] / h_now[rest]
+            sq_rest = (z * z).sum(-1)  # (c, m)
+            for t, h in enumerate(trials):
+                zb = diff[..., a:b] / h[a:b]
+                lp = -0.5 * (sq_rest + (zb * zb).sum(-1)) - const[t]
+                scores[t] += float((torch.logsumexp(lp, dim=1) - log_m).sum())
+    return scores / len(x)
+
+
 def cross_validate(
     x: np.ndarray,
     rng: np.random.Generator,
@@ -95,11 +135,7 @@ def cross_validate(
     factors = np.ones(d)
     for _ in range(sweeps):
         for a, b in zip(edges[:-1], edges[1:], strict=True):
-            scores = []
-            for f in CV_FACTORS:
-                trial = factors.copy()
-                trial[a:b] = f
-                scores.append(heldout_loglik(x, floor_bandwidths(base * trial, x), folds))
+            scores = block_scores(x, base, factors, (a, b), folds)
             factors[a:b] = CV_FACTORS[int(np.argmax(scores))]
     # The search tunes h to the subsample; only then shrink it to the full n.
     return floor_bandwidths(base * factors * shrink, x)
