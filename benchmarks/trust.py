@@ -56,6 +56,7 @@ SETTINGS: dict[str, dict] = {
     "default (pessimism 1)": {},
     "Eq. 34 (pessimism 0)": {"pessimism": 0.0},
     "pessimism 1, rival Eq. 34 fit": {"rival": True},
+    "pessimism 1, NOPG-S": {"variant": "s"},
 }
 DEFAULT_SETTINGS = ("default (pessimism 1)", "Eq. 34 (pessimism 0)")
 
@@ -203,8 +204,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, default=None, help="report path")
     p.add_argument(
         "--settings",
-        default=",".join(DEFAULT_SETTINGS),
-        help=f"comma-separated names from: {'; '.join(SETTINGS)}",
+        default=";".join(DEFAULT_SETTINGS),
+        help=f"names separated by ';' (they hold commas), from: {'; '.join(SETTINGS)}",
     )
     args = p.parse_args(argv)
     seeds = args.seeds or (1 if args.quick else 5)
@@ -213,7 +214,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.cases:
         cases = tuple(cases[int(i)] for i in args.cases.split(","))
     out = args.out or (RESULTS / "trust.md")
-    settings = [x.strip() for x in args.settings.split(",")]
+    settings = [x.strip() for x in args.settings.split(";")]
     unknown = [x for x in settings if x not in SETTINGS]
     if unknown:
         p.error(f"unknown settings {unknown}")

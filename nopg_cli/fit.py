@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import math
 import sys
+import time
 from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from typing import Any
@@ -494,6 +495,7 @@ def optimise(
     low, high = prep.action_low, prep.action_high
     net = make_policy(cfg.variant, demos.observations, low, high, cfg.seed)
     up = Updater(prep, net, cfg, demos.n)
+    t0 = time.perf_counter()
     info: dict[str, Any] = {"starts_tried": choose_start(up, demos, cfg)}
     info["truncation_bound"] = {"initial": up.bound()}
     first = up.evaluate(up.model.next_nb.k, grad=False, rows=cfg.k is None)
@@ -504,6 +506,8 @@ def optimise(
         k = cfg.k
     k = min(k, up.model.next_nb.k)  # ≤ candidates
     state = FitState(net=net)
+    t_loop = time.perf_counter()
+    info["start_s"] = t_loop - t0
     good = copy_state(net)
     guard = AscentGuard(prep, cfg.lr) if up.model.pessimistic else None
     # disable=None: a bar on a terminal, silence in logs and pipes (make demo, CI).
@@ -531,6 +535,7 @@ def optimise(
         state.stop_reason = "interrupted"
     finally:
         bar.close()
+    info["updates_s"] = time.perf_counter() - t_loop
     # Keep the last step's parameters unless the loop stopped on a non-finite value or they
     # evaluate to one; then fall back to the last parameters that evaluated finite.
     final = None
@@ -556,11 +561,14 @@ def run_fit(
     start, and its policy is kept instead when the *pessimistic* model rates it higher: the
     optimistic model explores further from the data, the pessimistic one judges.
     """
+    t0 = time.perf_counter()
     rng = np.random.default_rng(cfg.seed)
     prep = prepare(demos, task, cfg, rng)
     low, high = prep.action_low, prep.action_high
     desc = "nopg fit" if cfg.pessimism == 0 or not cfg.rival else "nopg fit, pessimistic"
+    t_prep = time.perf_counter()
     up, state, k, final, info = optimise(prep, demos, task, cfg, progress, desc)
+    t_opt = time.perf_counter()
     net = up.net
     info["chosen"] = "pessimistic" if prep.model.pessimistic else "eq34"
     if prep.model.pessimistic and cfg.rival and state.stop_reason is None:
@@ -590,6 +598,13 @@ def run_fit(
     meta["support"], warnings = trust_checks(
         demos, task, cfg, prep, net, k, final, sensitivity=state.stop_reason != "interrupted"
     )
+    # Wall seconds of each phase (not part of the result: a rerun differs only here).
+    meta["timing"] = {
+        "prepare_s": t_prep - t0,
+        "start_s": info.pop("start_s"),
+        "updates_s": info.pop("updates_s"),
+        "after_s": time.perf_counter() - t_opt,  # rival fit, final evaluation, trust checks
+    }
     meta["warnings"] += warnings
     snapshot = {
         "support_states": torch.as_tensor(demos.observations, dtype=DTYPE),

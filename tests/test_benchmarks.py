@@ -26,8 +26,9 @@ QUICK = [
     ("benchmarks.speed", []),
     ("benchmarks.speed", ["--variant", "s", "--sizes", "1000"]),
     ("benchmarks.trust", ["--jobs", "1"]),
+    ("benchmarks.whole_fit", []),
 ]
-NO_PLOTS = ("benchmarks.speed", "benchmarks.trust")
+NO_PLOTS = ("benchmarks.speed", "benchmarks.trust", "benchmarks.whole_fit")
 
 
 @pytest.mark.parametrize(("module", "extra"), QUICK, ids=[m + " ".join(e) for m, e in QUICK])
