@@ -5,8 +5,9 @@ Per dataset: 100 trajectories × 30 steps of the task's scripted source (a fixed
 trajectory, K = K_b + ε𝟙𝟙ᵀ, ε ~ N(0, 1)); the deterministic experiment (NOPG-D, DPG) records
 it without action noise, the stochastic one (NOPG-S, PWIS) with N(0, 0.1²) per action
 (appendix B's Σ = diag(0.01, 0.01)). K_b is diag(−6, −3), not the appendix' diag(0.7, −0.7),
-which is unstable with the printed matrices (see ``tests/test_lqr_gradient.py``); the module
-attribute ``nopg_cli.tasks.lqr.K_INIT`` is set for the recording and restored after.
+which is unstable with the printed matrices (see ``tests/test_lqr_gradient.py``); it is the
+lqr task's own default (``nopg_cli.tasks.lqr.K_INIT``), so ``nopg record lqr --source
+script`` records the same behaviour.
 
 All estimators are evaluated at the same points: the true return's steepest-ascent curve
 from ``--start`` until the true gradient is small, resampled at equal arc length. It starts
@@ -44,7 +45,7 @@ from nopg_cli.nopg.objective import evaluate
 from nopg_cli.nopg.variants import VARIANTS
 from nopg_cli.tasks import get_task
 
-K_BEHAVIOUR = np.diag([-6.0, -3.0])  # the stabilising K_b of tests/test_lqr_gradient.py
+K_BEHAVIOUR = lqr_task.K_INIT  # the scripted source's stabilising mean gain K_b
 EPS_STD = 1.0  # the scripted source's per-trajectory ε ~ N(0, 1) (tasks/lqr.py)
 SIGMA = 0.1  # appendix B's stochastic policy: Σ = diag(0.01, 0.01); also the record noise
 K_ROWS = {"d": 5, "s": 10}  # appendix B: entries kept per row of P̂, NOPG-D / NOPG-S
@@ -150,13 +151,8 @@ def make_dataset(seed: int, variant: str) -> Dataset:
     FitConfig defaults except k (appendix B) and one μ₀ draw: x₀ = (1, 1) is deterministic.
     """
     task = get_task("lqr")
-    saved = lqr_task.K_INIT
-    lqr_task.K_INIT = K_BEHAVIOUR  # read by scripted_policy at every episode
-    try:
-        noise = SIGMA if variant == "s" else 0.0
-        demos = record(task, "script", seed, noise, episodes=EPISODES)
-    finally:
-        lqr_task.K_INIT = saved
+    noise = SIGMA if variant == "s" else 0.0
+    demos = record(task, "script", seed, noise, episodes=EPISODES)
     # The thesis' gradient estimators, so Eq. 34's model (tests/test_lqr_gradient.py says why).
     cfg = FitConfig(variant=variant, k=K_ROWS[variant], mc_mu0=1, seed=seed, pessimism=0.0)
     t0 = time.perf_counter()
@@ -644,7 +640,7 @@ def report(args, res: Results, plots: dict[str, Path], wall_s: float) -> str:
         f"{datasets} datasets × {EPISODES} trajectories × 30 steps of the `lqr` scripted "
         f"source, K = K_b + ε𝟙𝟙ᵀ (ε ~ N(0, 1) per trajectory) with **K_b = diag(−6, −3)**: "
         "appendix B's diag(0.7, −0.7) is unstable with the matrices as printed (ρ(A + BK) "
-        "≈ 1.27, J = −∞), so the benchmark sets `nopg_cli.tasks.lqr.K_INIT` while recording. "
+        "≈ 1.27, J = −∞), so the lqr task's scripted source uses K_b (`tasks/lqr.py` K_INIT). "
         f"{data_note} Policy u = diag(k₁, k₂)x (NOPG-S, PWIS: + N(0, 0.1²I), appendix B's "
         f"Σ). γ = 0.9; NOPG: FitConfig defaults (bandwidth CV, action widening, "
         f"{FitConfig().candidates} candidates, Z = {FitConfig().mc_policy} draws for NOPG-S, "

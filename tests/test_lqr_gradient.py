@@ -24,7 +24,7 @@ from nopg_cli.record.headless import record_script
 from nopg_cli.record.session import Session
 from nopg_cli.tasks import get_task
 
-K_BEHAVIOUR = np.diag([-6.0, -3.0])
+K_BEHAVIOUR = lqr_task.K_INIT  # the scripted source's mean gain
 
 
 def lqr_demos(tmp_path, seed):
@@ -43,8 +43,7 @@ def lqr_demos(tmp_path, seed):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_nopg_d_gradient_points_like_the_true_one(tmp_path, monkeypatch, seed):
-    monkeypatch.setattr(lqr_task, "K_INIT", K_BEHAVIOUR)
+def test_nopg_d_gradient_points_like_the_true_one(tmp_path, seed):
     demos, task = lqr_demos(tmp_path, seed)
     assert demos.n == 3000
     # The thesis' estimator (Eq. 34's model): the pessimistic one adds the pull back into the

@@ -276,3 +276,14 @@ def _unbounded(base):
     env = base()
     env.action_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
     return env
+
+
+def test_scripted_lqr_recordings_stay_bounded(cli, tmp_path):
+    """The lqr task's default behaviour gain is stable: its recordings do not diverge
+    (appendix B's printed diag(0.7, −0.7) reached |x| ≈ 790 in 30 steps)."""
+    out = tmp_path / "lqr.npz"
+    r = cli("record", "lqr", "--source", "script", "--episodes", "20", "--seed", "0", "--out", out)
+    assert r.exit_code == 0, r.stderr
+    d = load_demos(out)
+    assert np.abs(d.observations).max() < 20
+    assert np.abs(d.next_observations[d.truncated]).max() < 2  # each trajectory settles

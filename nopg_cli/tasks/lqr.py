@@ -8,7 +8,10 @@ import numpy as np
 from nopg_cli.envs import LQR_ID
 from nopg_cli.tasks.base import KeyMap, PhasePlane, Policy, Task
 
-K_INIT = np.diag([0.7, -0.7])  # appendix B, deterministic experiment
+# The scripted behaviour's mean gain. Appendix B prints diag(0.7, −0.7), which is unstable
+# with its matrices (ρ(A + BK) ≈ 1.27: recordings reached |x| ≈ 790); diag(−6, −3)
+# stabilises them and is what the gradient benchmark and test record with.
+K_INIT = np.diag([-6.0, -3.0])
 X0 = np.array([1.0, 1.0])
 
 
