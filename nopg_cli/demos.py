@@ -75,9 +75,13 @@ MAX_REACH = 1e12
 _CHAIN_ATOL = 1e-6
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Demos:
-    """Transitions of one task, from one file or several merged (see module docstring)."""
+    """Transitions of one task, from one file or several merged (see module docstring).
+
+    ``==`` compares the arrays' values, the metadata and the files (the dataclass default
+    would compare arrays with ``==`` and raise on their truth value).
+    """
 
     observations: np.ndarray
     actions: np.ndarray
@@ -128,6 +132,18 @@ class Demos:
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: getattr(self, k) for k in ARRAY_FIELDS}
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Demos):
+            return NotImplemented
+        return (
+            self.metadata == other.metadata
+            and self.files == other.files
+            and all(np.array_equal(getattr(self, k), getattr(other, k)) for k in ARRAY_FIELDS)
+        )
+
+    # Equal by value and the arrays are mutable: unhashable, like the arrays themselves.
+    __hash__ = None  # type: ignore[assignment]
 
 
 @dataclass

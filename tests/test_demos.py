@@ -276,3 +276,10 @@ def test_metadata_is_plain_json(tmp_path, demos):
         meta = json.loads(str(npz["metadata"][()]))
     assert meta["format_version"] == 1
     assert meta["task"] == "mountaincar"
+
+
+def test_demos_compare_by_value(tmp_path, make_demos):
+    a, b = make_demos(), make_demos()
+    assert a == b and a is not b
+    assert a != make_demos(seed=1)
+    assert load_demos(save_demos(tmp_path / "x.npz", a)) != a  # it now knows its file
