@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy import stats
 
 from nopg_cli.demos import Demos, from_episodes
 from nopg_cli.record import headless
@@ -55,12 +54,11 @@ def figure(size: tuple[float, float] = (6.4, 4.4)):
 
 
 def mean_ci(values) -> tuple[float, float]:
-    """Mean and the half-width of its 95% t-interval (nan for fewer than 2 values)."""
-    x = np.asarray(values, dtype=np.float64)
-    if len(x) < 2:
-        return float(x.mean()), float("nan")
-    half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
-    return float(x.mean()), float(half)
+    """Mean and the half-width of its 95% t-interval (nan for fewer than 2 values): ``nopg
+    eval``'s own ``mean_ci95``, so tables and the CLI never disagree."""
+    from nopg_cli.evaluate import mean_ci95
+
+    return mean_ci95(np.asarray(values, dtype=np.float64))
 
 
 def fmt_ci(values, digits: int = 1) -> str:

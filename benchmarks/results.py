@@ -31,7 +31,7 @@ SECTIONS = (
         "10. Trust, a dropped candidate: cloned start, CV's support kernel, "
         "V_halt = r_min/(1 − γ) (the defaults at commit 5f6b30f)",
     ),
-    ("trust_candidate_s", "11. Trust, a candidate: NOPG-S as the default variant"),
+    ("trust_candidate_s", "11. Trust, a dropped candidate: NOPG-S as the default variant"),
     ("whole_fit", "12. Whole fit: `nopg fit` from a cold process"),
 )
 

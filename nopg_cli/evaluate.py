@@ -10,12 +10,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from nopg_cli.fit import FitConfig
 from nopg_cli.nopg.maps import basis, project, thin_fraction, thin_mass
 from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import off_data_share
 from nopg_cli.nopg.support import Support, conditional, log_density, unsupported
 from nopg_cli.policy import PolicyFile, PolicyNet
 from nopg_cli.tasks import Task
+
+# For policy files that predate a metadata key: the fit's own defaults, from one place.
+DEFAULTS = FitConfig()
 
 ActionFn = Callable[[np.ndarray], np.ndarray]
 
@@ -148,17 +152,20 @@ def rollout(
 
 
 def mean_ci95(x: np.ndarray) -> tuple[float, float]:
-    """Mean and the half-width of its 95% t-interval (0 for a single value)."""
+    """Mean and the half-width of its 95% t-interval (NaN for a single value: no interval;
+    the benchmarks use this one definition too)."""
     from scipy import stats
 
     x = np.asarray(x, dtype=np.float64)
     if len(x) < 2:
-        return float(x.mean()), 0.0
+        return float(x.mean()), float("nan")
     half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
     return float(x.mean()), float(half)
 
 
-def _policy_draws(net: PolicyNet, obs: np.ndarray, seed: int, z: int = 15) -> torch.Tensor:
+def _policy_draws(
+    net: PolicyNet, obs: np.ndarray, seed: int, z: int = FitConfig.mc_policy
+) -> torch.Tensor:
     """(m, Z, dA) action draws at obs: the action itself for NOPG-D, Z draws for NOPG-S."""
     o = torch.as_tensor(obs, dtype=torch.float64)
     eta = None
@@ -182,7 +189,7 @@ def phase_maps(pf: PolicyFile, task: Task, size: int = 64, seed: int = 0) -> Pha
     obs = task.phase_to_obs(np.stack([uu.ravel(), vv.ravel()], axis=1))
     m = pf.model
     S = m["support_states"].numpy()
-    k = min(len(S), int(pf.metadata.get("candidates", 128)))
+    k = min(len(S), int(pf.metadata.get("candidates", DEFAULTS.candidates)))
     eps, idx = basis(
         obs,
         S,
@@ -190,7 +197,12 @@ def phase_maps(pf: PolicyFile, task: Task, size: int = 64, seed: int = 0) -> Pha
         m["h_s"].numpy(),
         m["h_a"],
         # As many draws per state as the fit used for NOPG-S's ε (Eq. 46).
-        _policy_draws(pf.net, obs, seed, int(pf.metadata.get("config", {}).get("mc_policy", 15))),
+        _policy_draws(
+            pf.net,
+            obs,
+            seed,
+            int(pf.metadata.get("config", {}).get("mc_policy", DEFAULTS.mc_policy)),
+        ),
         k,
     )
     value = project(eps, idx, m["q"]).numpy().reshape(size, size)
@@ -218,8 +230,8 @@ def support_off_data(pf: PolicyFile, seed: int = 0) -> float | None:
         log_tau_start=float(sp.get("log_tau_start", 0.0)),
     )
     S, A = m["support_states"].numpy(), m["support_actions"].to(torch.float64)
-    h_s, k = m["h_s"].numpy(), min(len(S), int(meta.get("candidates", 128)))
-    z = int(meta.get("config", {}).get("mc_policy", 15))
+    h_s, k = m["h_s"].numpy(), min(len(S), int(meta.get("candidates", DEFAULTS.candidates)))
+    z = int(meta.get("config", {}).get("mc_policy", DEFAULTS.mc_policy))
 
     def u_at(states: np.ndarray, start: bool = False) -> torch.Tensor:
         nb = state_neighbours(S, states, h_s, k)
@@ -271,7 +283,8 @@ def overrated_by(meta: dict, disc_mean: float, disc_half: float) -> float | None
     if "top_value" not in sp or not math.isfinite(j_hat):
         return None
     tol = OVERRATE_TOLERANCE * abs(float(sp["top_value"]) - float(sp["halt_value"]))
-    gap = j_hat - (disc_mean + disc_half)
+    half = disc_half if math.isfinite(disc_half) else 0.0  # one episode: its own return
+    gap = j_hat - (disc_mean + half)
     return gap if gap > tol else None
 
 

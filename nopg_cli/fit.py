@@ -17,10 +17,11 @@ from tqdm import tqdm
 from nopg_cli import __version__
 from nopg_cli.demos import MAX_MAGNITUDE, MAX_REACH, Demos
 from nopg_cli.errors import NopgError
+from nopg_cli.nopg import solve
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_actions
 from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import Evaluation, Model, build_model, evaluate, row_bound
-from nopg_cli.nopg.solve import DIRECT_MAX_N, SkeletonILU, WarmStarts
+from nopg_cli.nopg.solve import SkeletonILU, WarmStarts
 from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k
 from nopg_cli.nopg.support import (
     SUPPORT_RATIO,
@@ -51,7 +52,8 @@ def kernel_dtype(precision: str, n: int) -> torch.dtype:
     (``solve_bellman`` follows P̂'s dtype) and returns float64 q and μ.
     """
     if precision == "auto":
-        return torch.float32 if n > DIRECT_MAX_N else torch.float64
+        # Read at call time: a test (or user) that moves the threshold moves both sides.
+        return torch.float32 if n > solve.DIRECT_MAX_N else torch.float64
     return torch.float32 if precision == "float32" else torch.float64
 
 
@@ -147,7 +149,8 @@ def _per_dim(values: tuple[float, ...] | None, d: int, name: str) -> np.ndarray 
     if len(values) == 1:
         return np.full(d, values[0])
     if len(values) != d:
-        raise NopgError(f"{name} needs 1 value or {d} (one per dimension), got {len(values)}")
+        want = "1 value" if d == 1 else f"1 value or {d} (one per dimension)"
+        raise NopgError(f"{name} needs {want}, got {len(values)}")
     return np.asarray(values, dtype=np.float64)
 
 

@@ -244,7 +244,7 @@ def test_cli_fit_end_to_end(tmp_path, cli):
         "--action-factor",
         "1,2",
     )
-    assert r.exit_code == 2 and "needs 1 value or 1" in r.stderr
+    assert r.exit_code == 2 and "needs 1 value, got 2" in r.stderr
     r = cli("fit", demo, "--iterations", "2", "--out", out, "--quiet", "--force", "--precision",
             "float32")  # fmt: skip
     assert r.exit_code == 0, r.output
