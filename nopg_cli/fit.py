@@ -89,6 +89,9 @@ class FitConfig:
     init: str = "auto"
     clone_steps: int = 300
     rival: bool = False  # with pessimism: also fit Eq. 34's model (``run_fit``)
+    # Fits from this many seeds (seed, seed + 1, ...), keeping the best final Ĵ (``run_fit``):
+    # a candidate against local optima such as a stall (benchmarks/results/trust_restarts.md).
+    restarts: int = 1
     # The support kernel's action bandwidth is CV's times widening**support_widening: with
     # CV's own (0), the 88-step Eq. 34 policies of 10 mountaincar demonstrations count as
     # off the data and the pessimistic fit stays near the demonstrator (141 steps); with the
@@ -108,6 +111,8 @@ class FitConfig:
             raise NopgError(f"init must be one of {', '.join(INITS)}")
         if not 0.0 <= self.pessimism <= 1.0:
             raise NopgError(f"pessimism must be in [0, 1], not {self.pessimism}")
+        if self.restarts < 1:
+            raise NopgError("restarts must be ≥ 1")
         if self.k is not None and self.k < 1:
             raise NopgError("k must be ≥ 1")
         if self.candidates < 1 or not 0 < self.kl_delta < math.inf:
@@ -571,6 +576,17 @@ def run_fit(
     desc = "nopg fit" if cfg.pessimism == 0 or not cfg.rival else "nopg fit, pessimistic"
     t_prep = time.perf_counter()
     up, state, k, final, info = optimise(prep, demos, task, cfg, progress, desc)
+    for r in range(1, cfg.restarts):
+        if state.stop_reason is not None:
+            break
+        cfg_r = replace(cfg, seed=cfg.seed + r)
+        up_r, state_r, k_r, final_r, _ = optimise(prep, demos, task, cfg_r, progress, f"{desc} {r}")
+        info.setdefault("restart_j_hats", []).append(final_r.j_hat)
+        if state_r.stop_reason is None and final_r.j_hat > final.j_hat:
+            up, state, k, final = up_r, state_r, k_r, final_r
+            info["restart_kept"] = r
+        if state_r.stop_reason == "interrupted":
+            state.stop_reason = "interrupted"
     t_opt = time.perf_counter()
     net = up.net
     info["chosen"] = "pessimistic" if prep.model.pessimistic else "eq34"

@@ -271,6 +271,7 @@ def parse_actions(stdout: str) -> np.ndarray:
     return np.array([[float(v) for v in line.split()] for line in stdout.splitlines()])
 
 
+@pytest.mark.slow  # builds the C++ example against libtorch (about a minute)
 @pytest.mark.parametrize("variant", ["d", "s"])
 def test_cpp_controller_matches_python(policy_demo, policies, tmp_path, variant):
     exported = export_policy(policies[variant], "torchscript", tmp_path / "p.ts.pt").path
@@ -294,6 +295,7 @@ def test_cpp_controller_matches_python(policy_demo, policies, tmp_path, variant)
     assert np.max(np.abs(parse_actions(proc.stdout) - want[:2])) <= 1e-5
 
 
+@pytest.mark.slow
 def test_cpp_controller_rejects_bad_observations(policy_demo, policies, tmp_path):
     exported = export_policy(policies["d"], "torchscript", tmp_path / "p.ts.pt").path
     for bad in ("1 2 3", "0.1 x", "0.1"):

@@ -504,3 +504,14 @@ def test_a_fit_never_imports_the_compiler_stack(tmp_path):
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_restarts_keep_the_best_final_j_hat():
+    from tests.conftest import synthetic_demos
+
+    demos, task = synthetic_demos((8, 8, 8)), get_task("mountaincar")
+    one, _ = run_fit(demos, task, FitConfig(seed=0, iterations=3), progress=False)
+    three, _ = run_fit(demos, task, FitConfig(seed=0, iterations=3, restarts=3), progress=False)
+    tried = three.metadata["selection"]["restart_j_hats"]
+    assert len(tried) == 2
+    assert three.metadata["j_hat"] == max([one.metadata["j_hat"], *tried])

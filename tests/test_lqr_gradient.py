@@ -42,6 +42,7 @@ def lqr_demos(tmp_path, seed):
     return from_episodes(s.episodes, s.metadata), task
 
 
+@pytest.mark.slow  # three 3 000-transition fits and their gradients (about 100 s)
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_nopg_d_gradient_points_like_the_true_one(tmp_path, seed):
     demos, task = lqr_demos(tmp_path, seed)

@@ -22,6 +22,8 @@ import torch
 from nopg_cli.demos import load_demos
 from nopg_cli.policy import load_policy
 
+pytestmark = pytest.mark.slow  # 21 real processes, about two minutes; `make test` runs them
+
 SIGNALS = [signal.SIGINT, signal.SIGTERM, signal.SIGKILL]
 RNG = np.random.default_rng(13)  # the moments are random but the same on every run
 REPO = Path(__file__).resolve().parent.parent
