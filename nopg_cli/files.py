@@ -8,7 +8,7 @@ import signal
 import tempfile
 import threading
 from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -109,14 +109,9 @@ def atomic_target(path: str | Path, *, hold_signals: bool = True) -> Iterator[Pa
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_partials(path)
     tmp = path.with_name(f".{path.name}{PARTIAL}{os.getpid()}")
-    with deferred_signals() if hold_signals else _nothing():
+    with deferred_signals() if hold_signals else nullcontext():
         try:
             yield tmp
             os.replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
-
-
-@contextmanager
-def _nothing() -> Iterator[None]:
-    yield

@@ -576,17 +576,22 @@ def run_fit(
     desc = "nopg fit" if cfg.pessimism == 0 or not cfg.rival else "nopg fit, pessimistic"
     t_prep = time.perf_counter()
     up, state, k, final, info = optimise(prep, demos, task, cfg, progress, desc)
+    spent = {key: info.pop(key) for key in ("start_s", "updates_s")}
+    tried, kept = [], 0
     for r in range(1, cfg.restarts):
         if state.stop_reason is not None:
             break
         cfg_r = replace(cfg, seed=cfg.seed + r)
-        up_r, state_r, k_r, final_r, _ = optimise(prep, demos, task, cfg_r, progress, f"{desc} {r}")
-        info.setdefault("restart_j_hats", []).append(final_r.j_hat)
-        if state_r.stop_reason is None and final_r.j_hat > final.j_hat:
-            up, state, k, final = up_r, state_r, k_r, final_r
-            info["restart_kept"] = r
-        if state_r.stop_reason == "interrupted":
+        fit_r = optimise(prep, demos, task, cfg_r, progress, f"{desc} {r}")
+        for key in spent:
+            spent[key] += fit_r[4].pop(key)
+        tried.append(fit_r[3].j_hat)
+        if fit_r[1].stop_reason is None and fit_r[3].j_hat > final.j_hat:
+            (up, state, k, final, info), kept = fit_r, r  # its own starts and bounds too
+        if fit_r[1].stop_reason == "interrupted":
             state.stop_reason = "interrupted"
+    if tried:
+        info["restart_j_hats"], info["restart_kept"] = tried, kept
     t_opt = time.perf_counter()
     net = up.net
     info["chosen"] = "pessimistic" if prep.model.pessimistic else "eq34"
@@ -620,8 +625,7 @@ def run_fit(
     # Wall seconds of each phase (not part of the result: a rerun differs only here).
     meta["timing"] = {
         "prepare_s": t_prep - t0,
-        "start_s": info.pop("start_s"),
-        "updates_s": info.pop("updates_s"),
+        **spent,  # over every restart
         "after_s": time.perf_counter() - t_opt,  # rival fit, final evaluation, trust checks
     }
     meta["warnings"] += warnings

@@ -177,6 +177,11 @@ def save_policy(path: str | Path, pf: PolicyFile, *, overwrite: bool = False) ->
     path = Path(path)
     refuse_existing(path, overwrite)
     refuse_non_finite(pf, path)
+    return _write_policy(path, pf)
+
+
+def _write_policy(path: Path, pf: PolicyFile) -> Path:
+    """The atomic write itself (``save_policy`` and ``save_fitted`` check first)."""
     blob: dict[str, Any] = {
         "format_version": torch.tensor(FORMAT_VERSION),
         "metadata": json.dumps(pf.metadata, sort_keys=True),
@@ -198,14 +203,17 @@ def save_fitted(path: str | Path, pf: PolicyFile, *, overwrite: bool = False) ->
     path = Path(path)
     refuse_non_finite(pf, path)  # nothing to rescue
     try:
-        return save_policy(path, pf, overwrite=overwrite)
+        refuse_existing(path, overwrite)  # re-checked: another fit may have written it
+        return _write_policy(path, pf)
     except (OSError, NopgError) as e:
         why = e.problem if isinstance(e, NopgError) else (e.strerror or str(e))
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     name = f"{path.stem}.rescued-{stamp}-{os.getpid()}{path.suffix}"
     for folder in (path.parent, Path.cwd(), Path(tempfile.gettempdir())):
         try:
-            rescued = save_policy(folder / name, pf)
+            rescued = folder / name
+            refuse_existing(rescued, False)
+            _write_policy(rescued, pf)
         except (OSError, NopgError):
             continue
         raise NopgError(f"could not write ({why}); the fitted policy is saved as {rescued}", path)
@@ -300,30 +308,30 @@ def _numbers(x: Any) -> bool:
     return isinstance(x, list) and all(_number(v) for v in x)
 
 
+def _count(x: Any, most: int | None = None) -> bool:
+    """An int (not a bool) ≥ 1, and ≤ ``most`` if given."""
+    ok = isinstance(x, int) and not isinstance(x, bool) and x >= 1
+    return ok and (most is None or x <= most)
+
+
 # The metadata that eval, export and the reports read, and what each must be: a hand-edited
 # (or fuzzed) file is refused at load, not deep inside an evaluation.
 METADATA_TYPES: dict[str, Any] = {
     "task": lambda x: isinstance(x, str),
-    "obs_dim": lambda x: isinstance(x, int) and not isinstance(x, bool) and x >= 1,
-    "act_dim": lambda x: isinstance(x, int) and not isinstance(x, bool) and x >= 1,
+    "obs_dim": _count,
+    "act_dim": _count,
     "action_low": _numbers,
     "action_high": _numbers,
     "gamma": _number,
     "j_hat": _number,
-    "candidates": lambda x: isinstance(x, int) and not isinstance(x, bool) and x >= 1,
+    "candidates": _count,
     "state_labels": lambda x: isinstance(x, list) and all(isinstance(v, str) for v in x),
     "history": lambda x: (
         isinstance(x, list)
         and all(isinstance(e, dict) and all(_number(v) for v in e.values()) for e in x)
     ),
     "config": lambda x: (
-        isinstance(x, dict)
-        and (
-            "mc_policy" not in x
-            or isinstance(x["mc_policy"], int)
-            and not isinstance(x["mc_policy"], bool)
-            and 1 <= x["mc_policy"] <= 1000
-        )
+        isinstance(x, dict) and ("mc_policy" not in x or _count(x["mc_policy"], 1000))
     ),
     "support": lambda x: (
         isinstance(x, dict)

@@ -319,7 +319,6 @@ def write_recording(path: Path, data: EvalData) -> Path:
     A dedicated ``RecordingStream`` (not the global one) so that calling this twice, or from a
     process that logs elsewhere, never mixes recordings.
     """
-
     path = Path(path)
     # Streamed to a side name and renamed when complete: an interrupt or a full disk never
     # leaves a truncated recording (which `rerun rrd verify` would accept) under ``path``.

@@ -47,30 +47,18 @@ def floor_bandwidths(h: np.ndarray, x: np.ndarray) -> np.ndarray:
     return out.astype(np.float64)
 
 
-def heldout_loglik(x: np.ndarray, h: np.ndarray, folds: np.ndarray) -> float:
-    """Mean held-out log-likelihood of the product KDE with bandwidths h (d,), by folds (n,)."""
-    xt = torch.as_tensor(x, dtype=torch.float64)
-    ht = torch.as_tensor(h, dtype=torch.float64)
-    total = 0.0
-    for f in np.unique(folds):
-        test, train = xt[folds == f], xt[folds != f]
-        for chunk in torch.split(test, 512):
-            lp = log_gauss(chunk[:, None, :] - train[None, :, :], ht)
-            total += float((torch.logsumexp(lp, dim=1) - np.log(len(train))).sum())
-    return total / len(x)
-
-
 def block_scores(
     x: np.ndarray, base: np.ndarray, factors: np.ndarray, block: tuple[int, int], folds: np.ndarray
 ) -> np.ndarray:
-    """(len(CV_FACTORS),) ``heldout_loglik`` of each factor on columns ``block`` of x (n, d),
-    the other columns at ``base * factors`` (floored as ``floor_bandwidths`` does).
+    """(len(CV_FACTORS),) mean held-out log-likelihood of the product KDE, by ``folds`` (n,),
+    for each factor on columns ``block`` of x (n, d), the other columns at ``base * factors``
+    (floored as ``floor_bandwidths`` does).
 
-    The same likelihoods as calling ``heldout_loglik`` per factor, at a fraction of its cost:
-    the pairwise differences and the other columns' squared distances are computed once per
-    chunk, not once per factor (30 factors). Only the summation order of the squared
+    The pairwise differences and the other columns' squared distances are computed once per
+    chunk, not once per factor (30 factors). Against a plain per-factor evaluation
+    (``tests/test_nopg_math.py``'s reference) only the summation order of the squared
     distances differs (the block's columns are added last), a last-bit change; the factors
-    chosen on the benchmarks' data are the same (``tests/test_nopg_math.py``).
+    chosen on the benchmarks' data are the same.
     """
     a, b = block
     xt = torch.as_tensor(x, dtype=torch.float64)
