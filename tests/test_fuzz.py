@@ -181,13 +181,18 @@ def policy_bytes(draw, blob: dict) -> bytes:
     return bytes(data)
 
 
+def drawn_policy(tmp_path_factory, data, blob: dict) -> tuple[Path, bytes]:
+    """A mutated policy file (``policy_bytes``) in a fresh folder, and its bytes."""
+    content = data.draw(policy_bytes(blob))
+    policy = tmp_path_factory.mktemp("fuzz") / "p.pt"
+    policy.write_bytes(content)
+    return policy, content
+
+
 @given(data=st.data())
 def test_mutated_policies_through_eval_preview(tmp_path_factory, policy_blob, data):
-    content = data.draw(policy_bytes(policy_blob))
-    root = tmp_path_factory.mktemp("fuzz")
-    policy = root / "p.pt"
-    policy.write_bytes(content)
-    png = root / "png"
+    policy, content = drawn_policy(tmp_path_factory, data, policy_blob)
+    png = policy.parent / "png"
     r = run("eval", policy, "--no-rollout", "--png", png)
     check(r, {policy: content}, [png / "value_map.png"], _load_png)
 
@@ -196,11 +201,8 @@ def test_mutated_policies_through_eval_preview(tmp_path_factory, policy_blob, da
 @settings(max_examples=max(4, settings().max_examples // 10))
 @given(data=st.data())
 def test_mutated_policies_through_export(tmp_path_factory, policy_blob, data):
-    content = data.draw(policy_bytes(policy_blob))
-    root = tmp_path_factory.mktemp("fuzz")
-    policy = root / "p.pt"
-    policy.write_bytes(content)
-    out = root / "p.ts.pt"
+    policy, content = drawn_policy(tmp_path_factory, data, policy_blob)
+    out = policy.parent / "p.ts.pt"
     check(run("export", policy, "--out", out), {policy: content}, [out], torch.jit.load)
 
 

@@ -407,15 +407,22 @@ def test_terminal_rows_do_not_disable_k_star():
     assert choose_k(eps, 0.2) == 1
 
 
+def heldout_loglik(x: np.ndarray, h: np.ndarray, folds: np.ndarray) -> float:
+    """The plain reference: mean held-out log-likelihood of the product KDE with bandwidths
+    h (d,), by folds (n,), every pair recomputed."""
+    xt, ht = torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(h, dtype=torch.float64)
+    total = 0.0
+    for f in np.unique(folds):
+        test, train = xt[folds == f], xt[folds != f]
+        lp = log_gauss(test[:, None, :] - train[None, :, :], ht)
+        total += float((torch.logsumexp(lp, dim=1) - np.log(len(train))).sum())
+    return total / len(x)
+
+
 @pytest.mark.parametrize("block", [(0, 2), (2, 3)])
 def test_block_scores_are_heldout_logliks_per_factor(block):
-    """CV's batched sweep gives each factor the likelihood ``heldout_loglik`` gives it."""
-    from nopg_cli.nopg.bandwidth import (
-        CV_FACTORS,
-        block_scores,
-        floor_bandwidths,
-        heldout_loglik,
-    )
+    """CV's batched sweep gives each factor the likelihood the plain reference gives it."""
+    from nopg_cli.nopg.bandwidth import CV_FACTORS, block_scores, floor_bandwidths
 
     rng = np.random.default_rng(4)
     x = np.column_stack(

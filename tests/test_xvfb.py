@@ -88,6 +88,18 @@ def _find_window(display: str, title: str) -> str:
     return ""
 
 
+def _focus_recorder(display: str, proc: subprocess.Popen) -> None:
+    """Wait for the recorder's window, then give it the keyboard."""
+    window = _wait(
+        f"a window titled {WINDOW_TITLE!r}",
+        lambda: proc.poll() is None and _find_window(display, WINDOW_TITLE),
+    )
+    # No window manager under Xvfb: put the pointer in the window and give it focus, so
+    # xdotool's real (XTEST) key events reach it.
+    _xdotool(display, "mousemove", "--window", window, "100", "100")
+    _xdotool(display, "windowfocus", "--sync", window)
+
+
 def test_record_in_a_real_window(tmp_path, display, nopg_process):
     out = tmp_path / "xvfb.npz"
     argv, env = nopg_process(
@@ -106,14 +118,7 @@ def test_record_in_a_real_window(tmp_path, display, nopg_process):
     )
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        window = _wait(
-            f"a window titled {WINDOW_TITLE!r}",
-            lambda: proc.poll() is None and _find_window(display, WINDOW_TITLE),
-        )
-        # No window manager under Xvfb: put the pointer in the window and give it focus, so
-        # xdotool's real (XTEST) key events reach it.
-        _xdotool(display, "mousemove", "--window", window, "100", "100")
-        _xdotool(display, "windowfocus", "--sync", window)
+        _focus_recorder(display, proc)
         _xdotool(display, "keydown", "Right")
         time.sleep(1.5)  # about 45 steps at the env's 30 fps; the test only needs a few
         ARTIFACTS.mkdir(exist_ok=True)
@@ -166,12 +171,7 @@ def test_keyboard_recording_survives_signals(tmp_path, display, nopg_process, si
                              "--out", out, DISPLAY=display, SDL_VIDEODRIVER="x11")  # fmt: skip
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        window = _wait(
-            f"a window titled {WINDOW_TITLE!r}",
-            lambda: proc.poll() is None and _find_window(display, WINDOW_TITLE),
-        )
-        _xdotool(display, "mousemove", "--window", window, "100", "100")
-        _xdotool(display, "windowfocus", "--sync", window)
+        _focus_recorder(display, proc)
         _xdotool(display, "keydown", "Right")
         time.sleep(0.5)
         _xdotool(display, "keyup", "Right")
