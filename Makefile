@@ -42,7 +42,7 @@ demo: install
 # The thesis' experiments (benchmarks/results/*.md + PNGs, stitched into
 # benchmarks/RESULTS.md): three hours or so on 2 cores (trust.py alone about one). bench-quick
 # is the smoke run.
-BENCHES := lqr_gradient pendulum_grid random_data mountaincar trust speed whole_fit
+BENCHES := lqr_gradient pendulum_grid random_data mountaincar trust speed whole_fit solvers
 bench: install
 	for b in $(BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b || exit 1; done
 	$(PY) -m benchmarks.speed --variant s --sizes 1000 3000 10000 30000 100000 \
@@ -58,6 +58,7 @@ bench-quick: install
 	SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.trust --quick --out $(DEMO)/bench/trust.md
 	$(PY) -m benchmarks.speed --quick --out $(DEMO)/bench/speed.md
 	$(PY) -m benchmarks.whole_fit --quick --out $(DEMO)/bench/whole_fit.md
+	$(PY) -m benchmarks.solvers --quick --out $(DEMO)/bench/solvers.md
 	$(PY) -m benchmarks.results --results $(DEMO)/bench --out $(DEMO)/bench/RESULTS.md
 
 clean:

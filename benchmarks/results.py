@@ -34,6 +34,7 @@ SECTIONS = (
     ("trust_candidate_s", "11. Trust, a dropped candidate: NOPG-S as the default variant"),
     ("whole_fit", "12. Whole fit: `nopg fit` from a cold process"),
     ("trust_restarts", "13. Trust, a candidate not adopted: three restarts (mountaincar cells)"),
+    ("solvers", "14. Bellman solvers: LU against Krylov on real fits"),
 )
 
 

@@ -6,8 +6,10 @@ Timed separately: the one-time preparation (bandwidth CV, KD-tree neighbours, ac
 widening, model) and the policy update of the fit loop (policy draws, ``evaluate`` with the
 sparse Bellman solves, backward pass, Adam step). The update time is the *mean* over 30
 updates after 2 warm-up ones, so it carries its share of the preconditioner rebuilds (every
-10 updates) as a whole fit does; the median is shown too. "solver" is the ``solve_bellman``
-part of an update (mean), "iterations" BiCGSTAB's per system (mean).
+10 updates) as a whole fit does; the median is shown too. "solver ms" is the Bellman solve's
+part of an update (mean, from ``Evaluation.solve``), "iterations" BiCGSTAB's per solve (the
+larger of q's and μ's, mean; 0 for the LU) and "solver" the method ``SolverConfig`` "auto"
+used.
 
     python -m benchmarks.speed [--quick] [--threads T] [--out benchmarks/results/speed.md]
     python -m benchmarks.speed --variant s --sizes 1000 3000 10000 --out .../speed_s.md
@@ -37,6 +39,7 @@ COLUMNS = (  # (header, key of measure()'s result, format)
     ("update ms (median)", "update_median_ms", "{:.1f}"),
     ("solver ms", "solver_ms", "{:.1f}"),
     ("iterations", "iterations", "{:.1f}"),
+    ("solver", "solver", "{}"),
     ("RSS before prepare MB", "base_rss_mb", "{:.0f}"),
     ("peak RSS MB", "peak_rss_mb", "{:.0f}"),
 )
@@ -54,6 +57,7 @@ def measure(
     warmup: int = 2,
     seed: int = 0,
     pessimism: float = 1.0,
+    solver: str = "auto",
 ) -> dict[str, Any]:
     """Time ``prepare`` and ``updates`` fit-loop updates on n random pendulum transitions."""
     import numpy as np
@@ -63,8 +67,6 @@ def measure(
         torch.set_num_threads(threads)
 
     from nopg_cli.fit import FitConfig, Updater, prepare
-    from nopg_cli.nopg import objective
-    from nopg_cli.nopg import solve as solve_mod
     from nopg_cli.nopg.sparse import choose_k
     from nopg_cli.policy import make_policy
     from nopg_cli.tasks import get_task
@@ -72,49 +74,30 @@ def measure(
     task = get_task("pendulum")
     demos = record(task, "random", seed, samples=n)
     base_rss = peak_rss_mb()
-    cfg = FitConfig(seed=seed, variant=variant, pessimism=pessimism)
+    cfg = FitConfig(seed=seed, variant=variant, pessimism=pessimism, solver=solver)
     t0 = time.perf_counter()
     prep = prepare(demos, task, cfg, np.random.default_rng(seed))
     prepare_s = time.perf_counter() - t0
 
-    solver_s = [0.0]
-    solve = objective.solve_bellman
-
-    def timed_solve(*args, **kwargs):
-        t = time.perf_counter()
-        out = solve(*args, **kwargs)
-        solver_s[0] += time.perf_counter() - t
-        return out
-
-    objective.solve_bellman = timed_solve
-    iterations: list[int] = []
-    iterate = solve_mod._iterative
-
-    def counted(*args, **kwargs):
-        x, count = iterate(*args, **kwargs)
-        iterations.append(count)
-        return x, count
-
-    solve_mod._iterative = counted
     net = make_policy(variant, demos.observations, prep.action_low, prep.action_high, seed)
     up = Updater(prep, net, cfg, demos.n)  # the fit loop's own state and steps
     first = up.evaluate(up.model.next_nb.k, grad=False, rows=True)
     assert first.rows is not None
     k = choose_k(first.rows, cfg.kl_delta)
     update_ms, solver_ms = [], []
+    iterations: list[int] = []
+    methods: set[str] = set()
     for i in range(warmup + updates):
-        if i == warmup:
-            iterations.clear()
-        solver_s[0] = 0.0
         t = time.perf_counter()
         ev = up.evaluate(k)
         up.backward(ev)
         up.step(ev)
         if i >= warmup:
+            assert ev.solve is not None
             update_ms.append(1e3 * (time.perf_counter() - t))
-            solver_ms.append(1e3 * solver_s[0])
-    objective.solve_bellman = solve
-    solve_mod._iterative = iterate
+            solver_ms.append(1e3 * ev.solve.seconds)
+            iterations.append(ev.solve.iterations)
+            methods.add(ev.solve.method)
     return {
         "n": demos.n,
         "k": k,
@@ -125,6 +108,7 @@ def measure(
         "update_median_ms": float(np.median(update_ms)),
         "solver_ms": float(np.mean(solver_ms)),
         "iterations": float(np.mean(iterations)) if iterations else 0.0,
+        "solver": "+".join(sorted(methods)),
         "base_rss_mb": base_rss,
         "peak_rss_mb": peak_rss_mb(),
         "threads": torch.get_num_threads(),

@@ -21,7 +21,7 @@ from nopg_cli.nopg import solve
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_actions
 from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import Evaluation, Model, build_model, evaluate, row_bound
-from nopg_cli.nopg.solve import SkeletonILU, WarmStarts
+from nopg_cli.nopg.solve import SOLVERS, SolverConfig, make_solver
 from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k
 from nopg_cli.nopg.support import (
     SUPPORT_RATIO,
@@ -45,11 +45,12 @@ INITS = ("auto", "bc", "random")
 def kernel_dtype(precision: str, n: int) -> torch.dtype:
     """The dtype of the θ-dependent tensor work (kernels, top-k, surrogate, backward).
 
-    "auto" is float64 while Λ is factorised exactly (n ≤ ``DIRECT_MAX_N``) and float32 once
-    it is solved iteratively: the solver stops at a relative residual of 1e-4, so float64
-    weights (1e-16) would buy nothing there, while float32 halves the memory traffic and
-    runs the elementwise kernels 2–3× faster; the Krylov solve then runs in float32 too
-    (``solve_bellman`` follows P̂'s dtype) and returns float64 q and μ.
+    "auto" is float64 while Λ may still be factorised exactly (n ≤ ``DIRECT_MAX_N``) and
+    float32 above, where it is always solved iteratively: the solver stops at a relative
+    residual of 1e-4, so float64 weights (1e-16) would buy nothing there, while float32
+    halves the memory traffic and runs the elementwise kernels 2–3× faster; the Krylov solve
+    then runs in float32 too (``solve_iterative`` follows P̂'s dtype) and returns float64 q
+    and μ.
     """
     if precision == "auto":
         # Read at call time: a test (or user) that moves the threshold moves both sides.
@@ -79,6 +80,7 @@ class FitConfig:
     recheck_every: int = 50
     device: str = "cpu"
     precision: str = "auto"  # of the kernel and gradient tensors; see ``kernel_dtype``
+    solver: str = "auto"  # ``nopg.solve.SolverConfig.method``
     pessimism: float = 1.0  # β of ``nopg.support``: 0 is Eq. 34's model, 1 leaks fully
     support_bandwidth: tuple[float, ...] | None = None  # None: CV's action bandwidths
     # The policy's start: "bc" clones the demonstrated actions first, so a pessimistic
@@ -102,6 +104,8 @@ class FitConfig:
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
             raise NopgError(f"precision must be one of {', '.join(PRECISIONS)}")
+        if self.solver not in SOLVERS:
+            raise NopgError(f"solver must be one of {', '.join(SOLVERS)}")
         variant(self.variant)  # refuses an unknown name
         if self.iterations < 0 or not 0 < self.lr < math.inf:  # `not`: NaN fails too
             raise NopgError("iterations must be ≥ 0 and lr a positive number")
@@ -374,8 +378,8 @@ class Draws:
 
 class Updater:
     """The θ-dependent state of one fit: the policy on its device, Adam, the action draws
-    and what the Bellman solves carry from one update to the next (warm starts and the
-    preconditioner). ``run_fit`` and ``benchmarks/speed.py`` run the same updates."""
+    and the fit's ``Solver``, which carries warm starts and a preconditioner from one update
+    to the next. ``run_fit`` and ``benchmarks/speed.py`` run the same updates."""
 
     def __init__(self, prep: Prepared, net: PolicyNet, cfg: FitConfig, n: int) -> None:
         # --device moves the θ-dependent tensor work (kernels, top-k, backward); the sparse
@@ -389,8 +393,7 @@ class Updater:
         self.variant = variant(cfg.variant)  # chosen once: NOPG-D or NOPG-S
         self.draws = Draws(cfg, n, len(prep.mu0_states), len(prep.action_low))
         self.opt = Adam(net.parameters(), lr=cfg.lr)
-        self.precond = SkeletonILU()
-        self.warm = WarmStarts()
+        self.solver = make_solver(SolverConfig(method=cfg.solver))
 
     def evaluate(
         self, k: int, grad: bool = True, rows: bool = False, support: bool = False
@@ -403,8 +406,7 @@ class Updater:
                 self.net.draws(self.next_states, eta_next),
                 self.net.draws(self.mu0_states, eta0),
                 k,
-                self.warm.guess(),
-                self.precond,
+                self.solver,
                 with_rows=rows,
                 with_support=support,
             )
@@ -421,11 +423,11 @@ class Updater:
     def restart(self, lr: float) -> None:
         """A fresh Adam at ``lr`` and no warm starts (after ``AscentGuard`` moved θ back)."""
         self.opt = Adam(self.net.parameters(), lr=lr)
-        self.warm = WarmStarts()
+        self.solver.reset()
 
     def step(self, ev: Evaluation) -> None:
         self.opt.step()
-        self.warm.push(ev.q, ev.mu)
+        self.solver.accept(ev.q, ev.mu)
 
     def bound(self) -> dict[str, float]:
         with torch.no_grad():
@@ -518,6 +520,8 @@ def optimise(
     info["start_s"] = t_loop - t0
     good = copy_state(net)
     guard = AscentGuard(prep, cfg.lr) if up.model.pessimistic else None
+    solves: dict[str, int] = {}  # updates solved by each method (``SolverConfig``)
+    info["solves"] = solves
     # disable=None: a bar on a terminal, silence in logs and pipes (make demo, CI).
     bar = tqdm(range(cfg.iterations), disable=None if progress else True, desc=desc, unit="it")
     if progress and bar.disable:  # no bar (a log, a pipe): one line says where the fit is
@@ -532,6 +536,8 @@ def optimise(
                 break
             good = copy_state(net)
             state.history.append({"update": it, "j_hat": ev.j_hat, "k": k})
+            if ev.solve is not None:
+                solves[ev.solve.method] = solves.get(ev.solve.method, 0) + 1
             bar.set_postfix(J=f"{ev.j_hat:.4g}", k=k)
             if guard is not None and not guard.accept(ev.j_hat, net, up):
                 continue
@@ -577,6 +583,7 @@ def run_fit(
     t_prep = time.perf_counter()
     up, state, k, final, info = optimise(prep, demos, task, cfg, progress, desc)
     spent = {key: info.pop(key) for key in ("start_s", "updates_s")}
+    solves = info.pop("solves")
     tried, kept = [], 0
     for r in range(1, cfg.restarts):
         if state.stop_reason is not None:
@@ -585,6 +592,8 @@ def run_fit(
         fit_r = optimise(prep, demos, task, cfg_r, progress, f"{desc} {r}")
         for key in spent:
             spent[key] += fit_r[4].pop(key)
+        for method, count in fit_r[4].pop("solves").items():
+            solves[method] = solves.get(method, 0) + count
         tried.append(fit_r[3].j_hat)
         if fit_r[1].stop_reason is None and fit_r[3].j_hat > final.j_hat:
             (up, state, k, final, info), kept = fit_r, r  # its own starts and bounds too
@@ -618,6 +627,7 @@ def run_fit(
     meta = _metadata(demos, task, cfg, prep, k, state, final.j_hat, low, high)
     meta["selection"] = info  # starts tried, and which fit's policy was kept, with Ĵs
     meta["truncation_bound"] = bounds
+    meta["solver"] = {"method": cfg.solver, "updates_by": solves}
     # After Ctrl+C the user wants the policy now: the two extra models are skipped.
     meta["support"], warnings = trust_checks(
         demos, task, cfg, prep, net, k, final, sensitivity=state.stop_reason != "interrupted"

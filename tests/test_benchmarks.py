@@ -27,8 +27,9 @@ QUICK = [
     ("benchmarks.speed", ["--variant", "s", "--sizes", "1000"]),
     ("benchmarks.trust", ["--jobs", "1"]),
     ("benchmarks.whole_fit", []),
+    ("benchmarks.solvers", []),
 ]
-NO_PLOTS = ("benchmarks.speed", "benchmarks.trust", "benchmarks.whole_fit")
+NO_PLOTS = ("benchmarks.speed", "benchmarks.trust", "benchmarks.whole_fit", "benchmarks.solvers")
 
 
 @pytest.mark.parametrize(("module", "extra"), QUICK, ids=[m + " ".join(e) for m, e in QUICK])

@@ -108,11 +108,11 @@ def test_nan_stops_with_last_good_policy(tmp_path, monkeypatch):
     real = fit_mod.evaluate
     calls = {"n": 0}
 
-    def poisoned(model, variant, act_next, act_mu0, k, warm=None, precond=None, **kw):
+    def poisoned(model, variant, act_next, act_mu0, k, solver=None, **kw):
         calls["n"] += torch.is_grad_enabled()  # the updates' evaluations, as above
         if calls["n"] == 4 and torch.is_grad_enabled():
             act_next = act_next * float("nan")
-        return real(model, variant, act_next, act_mu0, k, warm, precond, **kw)
+        return real(model, variant, act_next, act_mu0, k, solver, **kw)
 
     monkeypatch.setattr(fit_mod, "evaluate", poisoned)
     demos, task = grid_demos(tmp_path)
@@ -251,16 +251,17 @@ def test_cli_fit_end_to_end(tmp_path, cli):
     assert load_policy(out).metadata["kernel_dtype"] == "float32"
 
 
-def test_float32_iterative_fit_tracks_float64_exact(tmp_path, monkeypatch):
-    """The large-n path (float32 kernels, iterative solve to 1e-4) forced on small data gives
+def test_float32_iterative_fit_tracks_float64_exact(tmp_path):
+    """The large-n path (float32 kernels, iterative solve to 1e-4) chosen on small data gives
     the same Ĵ trajectory as the exact float64 one, to the solver's tolerance."""
-    import nopg_cli.nopg.solve as solve
-
     demos, task = grid_demos(tmp_path)
-    exact = run_fit(demos, task, FitConfig(iterations=20, precision="float64"), progress=False)
-    monkeypatch.setattr(solve, "DIRECT_MAX_N", 0)
-    fast = run_fit(demos, task, FitConfig(iterations=20, precision="float32"), progress=False)
+    cfg = FitConfig(iterations=20, precision="float64", solver="direct")
+    exact = run_fit(demos, task, cfg, progress=False)
+    cfg = FitConfig(iterations=20, precision="float32", solver="krylov")
+    fast = run_fit(demos, task, cfg, progress=False)
     assert fast[0].metadata["kernel_dtype"] == "float32"
+    assert exact[0].metadata["solver"]["updates_by"] == {"direct": 20}
+    assert fast[0].metadata["solver"]["updates_by"] == {"krylov": 20}
     j_exact = np.array([h["j_hat"] for h in exact[1].history])
     j_fast = np.array([h["j_hat"] for h in fast[1].history])
     np.testing.assert_allclose(j_fast, j_exact, rtol=2e-3)
@@ -443,11 +444,12 @@ def test_pessimistic_fit_does_not_stall_where_eq34_does():
 
 def test_pessimistic_fit_reports_its_bandwidth_sensitivity(tmp_path, monkeypatch):
     """The fitted policy is re-rated with narrower and wider state kernels; the unchanged
-    kernel reproduces the fit's own Ĵ, so the check compares like with like."""
+    kernel reproduces the fit's own Ĵ, so the check compares like with like (exactly, with
+    the exact solver; a Krylov-solved Ĵ agrees to its 1e-4 tolerance)."""
     import nopg_cli.fit as fit_mod
 
     demos, task = grid_demos(tmp_path)
-    cfg = FitConfig(iterations=3)
+    cfg = FitConfig(iterations=3, solver="direct")
     pf, _ = run_fit(demos, task, cfg, progress=False)
     alt = pf.metadata["support"]["j_hat_state_bandwidth"]
     assert set(alt) == {"0.7", "1.4"} and all(np.isfinite(list(alt.values())))

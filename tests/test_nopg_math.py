@@ -10,6 +10,7 @@ import pytest
 import scipy.sparse as sp
 import torch
 
+from nopg_cli.errors import NopgError
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, silverman
 from nopg_cli.nopg.kernels import epsilon, log_gauss
 from nopg_cli.nopg.neighbours import state_neighbours
@@ -256,8 +257,8 @@ def test_closed_form_gradient_equals_autograd_through_rows(variant, dtype, da):
     assert max(float(r.abs().max()) for r in ref) > 0
 
 
-def test_iterative_solver_matches_direct(monkeypatch):
-    import nopg_cli.nopg.solve as solve
+def test_iterative_solver_matches_direct():
+    from nopg_cli.nopg import solve
 
     rng = np.random.default_rng(0)
     n, k = 400, 12  # k > the skeleton's 8, so the preconditioner is a real approximation
@@ -266,26 +267,62 @@ def test_iterative_solver_matches_direct(monkeypatch):
     vals /= vals.sum(axis=1, keepdims=True)
     P = transition_matrix(vals, cols, n)
     r, e0 = rng.normal(size=n), rng.uniform(size=n)
-    q1, mu1 = solve.solve_bellman(P, 0.97, r, e0)
-    monkeypatch.setattr(solve, "DIRECT_MAX_N", 0)
-    q2, mu2 = solve.solve_bellman(P, 0.97, r, e0, x0=(q1 * 0.9, mu1 * 1.1), rtol=1e-10)
+    exact = solve.DirectSolver(residuals=True).solve(P, 0.97, r, e0)
+    q1, mu1 = exact.q, exact.mu
+    assert exact.stats.method == "direct" and exact.stats.fill >= n
+    assert exact.stats.residual_q < 1e-12 and exact.stats.residual_mu < 1e-12
+    q2, mu2, _ = solve.solve_iterative(P, 0.97, r, e0, x0=(q1 * 0.9, mu1 * 1.1), rtol=1e-10)
     np.testing.assert_allclose(q2, q1, rtol=1e-7, atol=1e-7)
     np.testing.assert_allclose(mu2, mu1, rtol=1e-7, atol=1e-7)
     # A preconditioner from a perturbed (older) matrix still gives the exact solution.
     pre = solve.SkeletonILU()
     old = transition_matrix(np.roll(vals, 1, axis=1), cols, n)
     pre.get(old, 0.97)
-    q3, mu3 = solve.solve_bellman(P, 0.97, r, e0, rtol=1e-10, precond=pre)
+    q3, mu3, _ = solve.solve_iterative(P, 0.97, r, e0, rtol=1e-10, precond=pre)
     np.testing.assert_allclose(q3, q1, rtol=1e-7, atol=1e-7)
     np.testing.assert_allclose(mu3, mu1, rtol=1e-7, atol=1e-7)
-    # float32 kernels: the solve runs in float32 and still reaches the requested residual.
-    q4, mu4 = solve.solve_bellman(P.astype(np.float32), 0.97, r, e0, precond=solve.SkeletonILU())
-    assert q4.dtype == np.float64
+    # float32 kernels: the solve runs in float32 and still reaches the requested residual,
+    # and the statistics it reports are the residuals one computes by hand.
+    sol = solve.KrylovSolver(residuals=True).solve(P.astype(np.float32), 0.97, r, e0)
+    q4, mu4 = sol.q, sol.mu
+    assert q4.dtype == np.float64 and sol.stats.method == "krylov" and sol.stats.iterations > 0
     lam = sp.identity(n) - 0.97 * P
-    assert np.linalg.norm(lam @ q4 - r) <= 2e-4 * np.linalg.norm(r)
-    assert np.linalg.norm(lam.T @ mu4 - e0) <= 2e-4 * np.linalg.norm(e0)
+    res_q = np.linalg.norm(lam @ q4 - r) / np.linalg.norm(r)
+    res_mu = np.linalg.norm(lam.T @ mu4 - e0) / np.linalg.norm(e0)
+    assert res_q <= 2e-4 and res_mu <= 2e-4
+    assert sol.stats.residual_q == pytest.approx(res_q, rel=1e-3)
+    assert sol.stats.residual_mu == pytest.approx(res_mu, rel=1e-3)
     dense = np.eye(n) - 0.97 * P.toarray()
     np.testing.assert_allclose(dense @ q1, r, atol=1e-9)
+
+
+def test_auto_solver_hands_over_to_krylov_when_the_lu_fills_in():
+    """Direct while the LU's fill stays under the limit; the first factorisation above it
+    hands every later solve to Krylov, started from the solutions accepted so far."""
+    from nopg_cli.nopg import solve
+
+    rng = np.random.default_rng(3)
+    n, k = 300, 10
+    cols = np.stack([rng.choice(n, size=k, replace=False) for _ in range(n)])
+    vals = rng.uniform(size=(n, k))
+    vals /= vals.sum(axis=1, keepdims=True)
+    P = transition_matrix(vals, cols, n)
+    r, e0 = rng.normal(size=n), rng.uniform(size=n)
+    fill = solve.DirectSolver().solve(P, 0.9, r, e0).stats.fill
+    roomy = solve.make_solver(solve.SolverConfig(lu_max_fill=fill))
+    assert [roomy.solve(P, 0.9, r, e0).stats.method for _ in range(3)] == ["direct"] * 3
+    tight = solve.make_solver(solve.SolverConfig(lu_max_fill=fill - 1))
+    first = tight.solve(P, 0.9, r, e0)
+    tight.accept(first.q, first.mu)
+    second = tight.solve(P, 0.9, r, e0)
+    assert (first.stats.method, second.stats.method) == ("direct", "krylov")
+    assert second.stats.iterations <= 1  # warm-started from the exact solution
+    np.testing.assert_allclose(second.q, first.q, rtol=1e-4, atol=1e-4 * np.abs(first.q).max())
+    # Large systems never try the LU.
+    small = solve.make_solver(solve.SolverConfig(direct_max_n=n - 1))
+    assert small.solve(P, 0.9, r, e0).stats.method == "krylov"
+    with pytest.raises(NopgError, match="solver must be one of"):
+        solve.SolverConfig(method="cholesky")
 
 
 def test_skeleton_ilu_approximates_the_inverse_in_original_order():

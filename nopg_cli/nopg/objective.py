@@ -27,7 +27,7 @@ from torch import Tensor
 
 from nopg_cli.nopg.kernels import action_logits, epsilon, log_epsilon, log_gauss
 from nopg_cli.nopg.neighbours import Neighbours, truncation_bound
-from nopg_cli.nopg.solve import SkeletonILU, solve_bellman, transition_matrix
+from nopg_cli.nopg.solve import Solver, SolveStats, make_solver, transition_matrix
 from nopg_cli.nopg.sparse import top_k, top_positions
 from nopg_cli.nopg.support import (
     Support,
@@ -324,6 +324,7 @@ class Evaluation:
     mu: np.ndarray
     rows: Tensor | None  # (n, K) un-truncated rows for k* checks, when asked for
     off_data: float | None = None
+    solve: SolveStats | None = None  # None when the rows were non-finite and nothing was solved
 
 
 def off_data_share(u0: float, mu: np.ndarray, u: np.ndarray, gamma: float) -> float:
@@ -382,8 +383,7 @@ def evaluate(
     act_next: Tensor,
     act_mu0: Tensor,
     k: int,
-    warm: tuple[np.ndarray, np.ndarray] | None = None,
-    precond: SkeletonILU | None = None,
+    solver: Solver | None = None,
     with_rows: bool = False,
     with_support: bool = False,
 ) -> Evaluation:
@@ -391,8 +391,8 @@ def evaluate(
 
     variant: ``variants.variant("d" | "s")``, which builds the rows and pulls the P̂ term's
     gradient back; act_next: (n, Z, dA) at the next states; act_mu0: (N0, Z, dA) at the μ₀
-    draws; k: kept entries per row; warm: previous (q, μ) to start an iterative solver
-    from; precond: a preconditioner cache kept across the updates of one fit; with_rows:
+    draws; k: kept entries per row; solver: the fit's ``solve.Solver`` (its warm starts and
+    preconditioner carry over between updates; None: a fresh default one); with_rows:
     also return the full (n, K) rows, needed only when k* is (re)checked (NOPG-D: an extra
     pass); with_support: also return ``off_data`` when the model is not pessimistic.
 
@@ -426,7 +426,8 @@ def evaluate(
         # P̂′ shares P̂'s columns and row pointers: only the values are scaled.
         P_solve = transition_matrix(vals_np * keep[:, None].astype(vals_np.dtype), cols_np, model.n)
         r = r + model.gamma * model.support.halt_value * lam
-    q, mu = solve_bellman(P_solve, model.gamma, r, e0, warm, precond=precond)
+    sol = (solver or make_solver()).solve(P_solve, model.gamma, r, e0)
+    q, mu = sol.q, sol.mu
     value, tilt = variant.p_term(model, rows, P, q, mu, keep, lk, act_next)
     if keep is not None and model.support is not None:
         value += model.gamma * model.support.halt_value * float(mu @ (1.0 - keep))
@@ -447,4 +448,5 @@ def evaluate(
         mu=mu,
         rows=rows.full,
         off_data=off,
+        solve=sol.stats,
     )

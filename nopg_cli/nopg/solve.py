@@ -1,13 +1,23 @@
 """q and μ from the nonparametric Bellman equation: Λq = r and Λᵀμ = ε₀, Λ = I − γP̂.
 
-P̂ is sparse (k entries a row), so Λ is too; it is never inverted. Small systems use a
-sparse LU factorisation (exact, one factorisation for both solves). Larger ones use
-BiCGSTAB on the operator x ↦ x − γP̂x (and its transpose), warm-started from the previous
-updates' solutions, which change little between policy steps, with GMRES and then LU as
-fallbacks if it does not converge. Measured on 10⁴ rows × 84 entries: LU 3.4 s, cold
-BiCGSTAB 0.17 s, warm 0.03 s (rtol 1e-6, relative error of q ≈ 5e-6). A fit stops at a
-relative residual of 1e-4: over 100 updates on 10⁴ pendulum transitions Ĵ ended at −179.051
-against −179.044 with 1e-6 (4e-5 apart) with 45 % fewer iterations.
+P̂ is sparse (k entries a row), so Λ is too; it is never inverted. A fit holds one
+``Solver`` (``make_solver(SolverConfig)``): ``DirectSolver``, a sparse LU (exact, one
+factorisation for both solves); ``KrylovSolver``, BiCGSTAB on the operator x ↦ x − γP̂x (and
+its transpose), warm-started from the previous updates' solutions, which change little
+between policy steps, with GMRES and then LU as fallbacks if it does not converge; and
+``AutoSolver``, the default, which keeps the LU while its fill stays small and hands over to
+Krylov once it does not. Each solve returns its ``SolveStats`` (method, iterations, fill,
+seconds, and on request the residuals), so benchmarks time solvers without patching them.
+
+What decides between them is the LU's fill, not n (benchmarks/results/solvers.md, 30 updates
+of real fits, both solvers on the same systems): at 200–300 rows with ≤ 12 000 entries in
+L + U the LU costs about what Krylov does (~1 ms); at 729–2000 rows (mountaincar
+demonstrations, 10³ random pendulum samples) its factors hold 3–8× Λ's entries and it costs
+2–10× a warm Krylov solve, whose q and μ differ from the LU's by ≤ 4e-4 (relative). Measured
+on 10⁴ rows × 84 entries: LU 3.4 s, cold BiCGSTAB 0.17 s, warm 0.03 s (rtol 1e-6, relative
+error of q ≈ 5e-6). A fit stops at a relative residual of 1e-4: over 100 updates on 10⁴
+pendulum transitions Ĵ ended at −179.051 against −179.044 with 1e-6 (4e-5 apart) with 45 %
+fewer iterations.
 
 Krylov methods need about log(1/rtol)/(1 − γ) products for Λ's disk-shaped spectrum, so a
 fit preconditions them with an incomplete LU of a *skeleton* of Λ (``SkeletonILU``):
@@ -26,14 +36,22 @@ start); at 10⁵, 6.1. q's and μ's solves run on two threads (``threads``).
 
 from __future__ import annotations
 
+import math
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
+from nopg_cli.errors import NopgError
 from nopg_cli.nopg.threads import worker
 
+SOLVERS = ("auto", "direct", "krylov")
 DIRECT_MAX_N = 2_000
+LU_MAX_FILL = 10_000  # where LU and Krylov cost the same: benchmarks/results/solvers.md
 ITERATIVE_RTOL = 1e-4
 
 
@@ -143,7 +161,173 @@ class WarmStarts:
         )
 
 
-def solve_bellman(
+@dataclass(frozen=True)
+class SolverConfig:
+    """How a fit solves Λq = r and Λᵀμ = ε₀ (``FitConfig.solver`` picks ``method``).
+
+    method: "direct" (sparse LU, exact), "krylov" (preconditioned, warm-started BiCGSTAB to
+    ``rtol``) or "auto": direct while n ≤ ``direct_max_n`` and the LU stays sparse — the
+    first factorisation whose L + U hold more than ``lu_max_fill`` entries switches the fit to
+    Krylov for good (``AutoSolver``). residuals: also measure each solve's relative
+    residuals (two extra products; benchmarks and tests).
+    """
+
+    method: str = "auto"
+    rtol: float = ITERATIVE_RTOL
+    direct_max_n: int = DIRECT_MAX_N
+    lu_max_fill: int = LU_MAX_FILL
+    residuals: bool = False
+
+    def __post_init__(self) -> None:
+        if self.method not in SOLVERS:
+            raise NopgError(f"solver must be one of {', '.join(SOLVERS)}, not {self.method!r}")
+        if not 0.0 < self.rtol < 1.0:
+            raise NopgError(f"solver rtol must be in (0, 1), not {self.rtol}")
+
+
+@dataclass(frozen=True)
+class SolveStats:
+    """One solve of both systems: the method used, BiCGSTAB iterations (the larger of q's and
+    μ's; 0 for LU), the LU's fill nnz(L) + nnz(U) (0 for Krylov), wall seconds, and the
+    relative residuals ‖Λq − r‖/‖r‖ and ‖Λᵀμ − ε₀‖/‖ε₀‖ (NaN unless asked for)."""
+
+    method: str
+    iterations: int
+    fill: int
+    seconds: float
+    residual_q: float = math.nan
+    residual_mu: float = math.nan
+
+
+@dataclass(frozen=True)
+class Solution:
+    """q and μ, each (n,) float64, and how they were found."""
+
+    q: np.ndarray
+    mu: np.ndarray
+    stats: SolveStats
+
+
+class Solver(Protocol):
+    """Solves the Bellman pair for one fit; may keep state across its updates."""
+
+    def solve(self, P: sp.csr_matrix, gamma: float, r: np.ndarray, eps0: np.ndarray) -> Solution:
+        """P: (n, n) sparse P̂; r, eps0: (n,). Returns q = Λ⁻¹r, μ = Λ⁻ᵀε₀, Λ = I − γP̂."""
+        ...
+
+    def accept(self, q: np.ndarray, mu: np.ndarray) -> None:
+        """The policy stepped from the parameters these were solved for (warm starts)."""
+        ...
+
+    def reset(self) -> None:
+        """The policy jumped (restored or restarted): forget what the last steps carried."""
+        ...
+
+
+class DirectSolver:
+    """Sparse LU of Λ (SuperLU, COLAMD ordering), one factorisation for both solves; exact,
+    in float64 whatever P̂'s dtype. Stateless."""
+
+    def __init__(self, residuals: bool = False) -> None:
+        self.residuals = residuals
+
+    def solve(self, P: sp.csr_matrix, gamma: float, r: np.ndarray, eps0: np.ndarray) -> Solution:
+        t = time.perf_counter()
+        n = P.shape[0]
+        lam = (sp.identity(n, format="csc") - gamma * P.astype(np.float64)).tocsc()
+        lu = spla.splu(lam)
+        q = lu.solve(r.astype(np.float64))
+        mu = lu.solve(eps0.astype(np.float64), trans="T")
+        fill = int(lu.L.nnz + lu.U.nnz)
+        return _solution(q, mu, "direct", 0, fill, t, P, gamma, r, eps0, self.residuals)
+
+    def accept(self, q: np.ndarray, mu: np.ndarray) -> None:
+        pass
+
+    def reset(self) -> None:
+        pass
+
+
+class KrylovSolver:
+    """BiCGSTAB on x ↦ x − γP̂x and its transpose in P̂'s dtype, preconditioned by a
+    ``SkeletonILU`` and started from ``WarmStarts``' extrapolation (module docstring), with
+    GMRES and then LU as fallbacks. μ's solve runs on a second thread."""
+
+    def __init__(self, rtol: float = ITERATIVE_RTOL, residuals: bool = False) -> None:
+        self.rtol, self.residuals = rtol, residuals
+        self.precond = SkeletonILU()
+        self.warm = WarmStarts()
+
+    def solve(self, P: sp.csr_matrix, gamma: float, r: np.ndarray, eps0: np.ndarray) -> Solution:
+        t = time.perf_counter()
+        q, mu, its = solve_iterative(P, gamma, r, eps0, self.warm.guess(), self.rtol, self.precond)
+        return _solution(q, mu, "krylov", its, 0, t, P, gamma, r, eps0, self.residuals)
+
+    def accept(self, q: np.ndarray, mu: np.ndarray) -> None:
+        self.warm.push(q, mu)
+
+    def reset(self) -> None:
+        self.warm = WarmStarts()  # the preconditioner is still a good one: kept
+
+
+class AutoSolver:
+    """``SolverConfig.method == "auto"``: exact LU while it is cheap, Krylov once it is not.
+
+    An LU's cost is set by its fill, not by n: on two mountaincar demonstrations (n = 837,
+    k = 42) SuperLU's factors grow to ~50× Λ's entries and a factorisation costs more than a
+    whole Krylov update at 10³ random pendulum transitions (benchmarks/results/solvers.md).
+    So the fill of each factorisation is measured, and the first one above
+    ``lu_max_fill`` hands the rest of the fit to Krylov, which the warm starts (fed all
+    along) then start well. The choice depends only on P̂'s sparsity pattern, never on a
+    clock, so a seeded fit is reproducible.
+    """
+
+    def __init__(self, cfg: SolverConfig) -> None:
+        self.cfg = cfg
+        self.direct = DirectSolver(cfg.residuals)
+        self.krylov = KrylovSolver(cfg.rtol, cfg.residuals)
+        self.use_krylov = False
+
+    def solve(self, P: sp.csr_matrix, gamma: float, r: np.ndarray, eps0: np.ndarray) -> Solution:
+        if self.use_krylov or P.shape[0] > self.cfg.direct_max_n:
+            return self.krylov.solve(P, gamma, r, eps0)
+        sol = self.direct.solve(P, gamma, r, eps0)
+        self.use_krylov = sol.stats.fill > self.cfg.lu_max_fill
+        return sol
+
+    def accept(self, q: np.ndarray, mu: np.ndarray) -> None:
+        self.krylov.accept(q, mu)
+
+    def reset(self) -> None:
+        self.krylov.reset()
+
+
+def make_solver(cfg: SolverConfig | None = None) -> Solver:
+    """A fresh solver for one fit (or one evaluation) from its settings."""
+    cfg = cfg or SolverConfig()
+    if cfg.method == "direct":
+        return DirectSolver(cfg.residuals)
+    if cfg.method == "krylov":
+        return KrylovSolver(cfg.rtol, cfg.residuals)
+    return AutoSolver(cfg)
+
+
+def _solution(q, mu, method, its, fill, t0, P, gamma, r, eps0, residuals) -> Solution:
+    seconds = time.perf_counter() - t0
+    res_q = res_mu = math.nan
+    if residuals:
+        P64 = P.astype(np.float64)
+        res_q = _relative(q - gamma * (P64 @ q), r)
+        res_mu = _relative(mu - gamma * (P64.T @ mu), eps0)
+    return Solution(q, mu, SolveStats(method, its, fill, seconds, res_q, res_mu))
+
+
+def _relative(lhs: np.ndarray, b: np.ndarray) -> float:
+    b = np.asarray(b, dtype=np.float64)
+    return float(np.linalg.norm(lhs - b) / (np.linalg.norm(b) or 1.0))
+
+
+def solve_iterative(
     P: sp.csr_matrix,
     gamma: float,
     r: np.ndarray,
@@ -151,19 +335,17 @@ def solve_bellman(
     x0: tuple[np.ndarray, np.ndarray] | None = None,
     rtol: float = ITERATIVE_RTOL,
     precond: SkeletonILU | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(q, μ), each (n,) float64: q = Λ⁻¹r, μ = Λ⁻ᵀε₀ with Λ = I − γP̂ (P̂: (n, n) sparse).
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """(q, μ, iterations): q = Λ⁻¹r, μ = Λ⁻ᵀε₀ (each (n,) float64) by preconditioned
+    BiCGSTAB from x0; iterations is the larger of the two systems' counts.
 
-    The iterative path runs in P̂'s dtype: a float32 P̂ (``fit``'s float32 kernels) is solved
+    The solve runs in P̂'s dtype: a float32 P̂ (``fit``'s float32 kernels) is solved
     in float32, which streams half the bytes per product and reaches the same 1e-4 relative
     residual in the same number of iterations (float32 resolves ~1e-7 relative error, times
     Λ's condition ≤ (1 + γ)/(1 − γ)); mixing a float32 P̂ with float64 vectors would make
     scipy convert P̂ on every product.
     """
     n = P.shape[0]
-    if n <= DIRECT_MAX_N:
-        lu = spla.splu((sp.identity(n, format="csc") - gamma * P.astype(np.float64)).tocsc())
-        return lu.solve(r.astype(np.float64)), lu.solve(eps0.astype(np.float64), trans="T")
     dt = P.dtype
     g = dt.type(gamma)
     PT = P.T  # a CSC view: no copy, and its products are as fast as CSR's
@@ -187,7 +369,7 @@ def solve_bellman(
     mu, it_mu = mu_job.result()
     if precond is not None:
         precond.report(max(it_q, it_mu))
-    return q.astype(np.float64), mu.astype(np.float64)
+    return q.astype(np.float64), mu.astype(np.float64), max(it_q, it_mu)
 
 
 def _iterative(
