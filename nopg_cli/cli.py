@@ -259,13 +259,64 @@ def _fps_of(task: Any, fps: float | None, source: str) -> float:
 @click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
 @user_errors
 def info(files: tuple[Path, ...]) -> None:
-    """Summarise demonstration FILES: episodes, transitions, returns, lengths, state ranges."""
-    from nopg_cli.demos import load_demos, merge_demos, refuse_duplicates
+    """Summarise demonstration FILES (or minari:ID): episodes, transitions, returns, lengths,
+    state ranges."""
+    from nopg_cli.demos import load_source, merge_demos, refuse_duplicates
     from nopg_cli.report import demos_summary
 
     refuse_duplicates(files)
-    parts = [load_demos(f) for f in files]
+    parts = [load_source(f) for f in files]
     click.echo(demos_summary(parts, merge_demos(parts) if len(parts) > 1 else None))
+
+
+@main.group()
+def minari() -> None:
+    """Move demonstrations to and from local Minari datasets (Farama's offline-RL format).
+
+    Datasets live under $MINARI_DATASETS_PATH (default ~/.minari/datasets); nopg never
+    downloads one. `nopg fit minari:ID` fits a local dataset directly.
+    """
+
+
+@minari.command("export")
+@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--id", "dataset_id", required=True, help="Dataset id: [namespace/]name-vN.")
+@click.option("--force", is_flag=True, help="Replace an existing dataset with this id.")
+@user_errors
+def minari_export(files: tuple[Path, ...], dataset_id: str, force: bool) -> None:
+    """Write demonstration FILES (one task) as local Minari dataset --id."""
+    from nopg_cli.demos import load_many
+    from nopg_cli.minari_data import export_minari
+
+    demos = load_many(files)
+    folder = export_minari(demos, dataset_id, force=force)
+    click.echo(f"wrote Minari dataset {dataset_id} ({demos.n_episodes} episodes) to {folder}")
+
+
+@minari.command("import")
+@click.argument("dataset_id")
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Demonstration file to write  [default: demos/ID.npz, '/' as '_']",
+)
+@click.option("--force", is_flag=True, help="Overwrite an existing --out file.")
+@user_errors
+def minari_import(dataset_id: str, out: Path | None, force: bool) -> None:
+    """Write local Minari dataset DATASET_ID (a Box-space env) as a demonstration file."""
+    from nopg_cli.demos import save_demos
+    from nopg_cli.minari_data import PREFIX, check_id, dataset_files, load_minari
+
+    dataset_id = dataset_id.removeprefix(PREFIX)
+    check_id(dataset_id)
+    out = out or Path("demos") / f"{dataset_id.replace('/', '_')}.npz"
+    refuse_own_input(out, dataset_files(dataset_id))
+    refuse_existing(out, force)
+    check_writable(out)
+    demos = load_minari(dataset_id)
+    save_demos(out, demos, overwrite=force)
+    click.echo(f"wrote {out}: {demos.n_episodes} episodes, {demos.n} transitions of {demos.task}")
 
 
 @main.command("eval")
@@ -425,8 +476,16 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
     type=click.Choice(["auto", "float64", "float32"]),
     default="auto",
     show_default=True,
-    help="Of the kernels and gradient; auto: float64 up to 2000 transitions (exact solve), "
-    "float32 above (iterative solve to 1e-4).",
+    help="Of the kernels and gradient; auto: float64 up to 2000 transitions, float32 above "
+    "(iterative solve to 1e-4).",
+)
+@click.option(
+    "--solver",
+    type=click.Choice(["auto", "direct", "krylov"]),
+    default="auto",
+    show_default=True,
+    help="For the Bellman equations: direct (sparse LU, exact), krylov (BiCGSTAB to 1e-4, "
+    "warm-started), auto (LU while its fill stays small, else krylov).",
 )
 @click.option(
     "--k",
@@ -494,6 +553,7 @@ def fit(
     seed: int,
     device: str,
     precision: str,
+    solver: str,
     k: int | None,
     kl_delta: float,
     candidates: int,
@@ -506,7 +566,8 @@ def fit(
     force: bool,
     quiet: bool,
 ) -> None:
-    """Learn a policy from demonstration FILES (one task) with NOPG.
+    """Learn a policy from demonstration FILES (one task; minari:ID for a local Minari
+    dataset) with NOPG.
 
     Bandwidths and the sparsity k are chosen automatically; the progress bar shows the
     model's return estimate J and k. Ctrl+C (or SIGTERM) during the updates stops and saves
@@ -543,6 +604,7 @@ def fit(
         action_factor=_floats(action_factor),
         device=device,
         precision=precision,
+        solver=solver,
         pessimism=pessimism,
         support_bandwidth=_floats(support_bandwidth),
     )

@@ -437,14 +437,23 @@ def load_many(paths: Sequence[str | Path]) -> Demos:
     if not paths:
         raise NopgError("no demonstration files given")
     refuse_duplicates(paths)
-    return merge_demos([load_demos(p) for p in paths])
+    return merge_demos([load_source(p) for p in paths])
+
+
+def load_source(arg: str | Path) -> Demos:
+    """One demonstration file, or a local Minari dataset given as ``minari:ID``."""
+    if str(arg).startswith("minari:"):
+        from nopg_cli.minari_data import load_minari
+
+        return load_minari(str(arg))
+    return load_demos(arg)
 
 
 def refuse_duplicates(paths: Sequence[str | Path]) -> None:
     """``NopgError`` if one file is given twice (under any spelling or link)."""
     for i, p in enumerate(paths):
         for q in paths[:i]:
-            if same_file(p, q):
+            if same_file(p, q) or str(p) == str(q):
                 raise NopgError(f"given twice (also as {q}): its data would count double", p)
 
 

@@ -60,11 +60,12 @@ def remove_stale_partials(path: Path) -> None:
     power cut): their names carry the writer's pid."""
     for tmp in path.parent.glob(f".{path.name}{PARTIAL}*"):
         pid = tmp.name.rsplit(PARTIAL, 1)[1]
-        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+        if pid.isdigit() and int(pid) != os.getpid() and not process_alive(int(pid)):
             tmp.unlink(missing_ok=True)
 
 
-def _alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (this one included)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -517,3 +517,29 @@ def test_restarts_keep_the_best_final_j_hat():
     tried = three.metadata["selection"]["restart_j_hats"]
     assert len(tried) == 2
     assert three.metadata["j_hat"] == max([one.metadata["j_hat"], *tried])
+
+
+def test_fit_options_default_to_fit_config():
+    """One source of defaults: every `nopg fit` option named after a FitConfig field
+    defaults to that field's value, and its choices are the config's own."""
+    from dataclasses import fields
+
+    from nopg_cli.cli import fit as fit_cmd
+    from nopg_cli.fit import INITS, PRECISIONS
+    from nopg_cli.nopg.solve import SOLVERS
+
+    config = {f.name: f.default for f in fields(FitConfig)}
+    checked = []
+    for param in fit_cmd.params:
+        if param.name not in config:
+            continue
+        default = config[param.name]
+        if isinstance(default, tuple) or default is None:
+            assert param.default is None, param.name  # parsed from a string, or automatic
+        else:
+            assert param.default == default, (param.name, param.default, default)
+        checked.append(param.name)
+    assert {"iterations", "lr", "solver", "precision", "pessimism", "variant"} <= set(checked)
+    choices = {p.name: tuple(p.type.choices) for p in fit_cmd.params if hasattr(p.type, "choices")}
+    assert set(choices["solver"]) == set(SOLVERS) and set(choices["precision"]) == set(PRECISIONS)
+    assert "init" not in choices or set(choices["init"]) == set(INITS)

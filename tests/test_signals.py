@@ -22,7 +22,7 @@ import torch
 from nopg_cli.demos import load_demos
 from nopg_cli.policy import load_policy
 
-pytestmark = pytest.mark.slow  # 21 real processes, about two minutes; `make test` runs them
+pytestmark = pytest.mark.slow  # 24 real processes, about two minutes; `make test` runs them
 
 SIGNALS = [signal.SIGINT, signal.SIGTERM, signal.SIGKILL]
 RNG = np.random.default_rng(13)  # the moments are random but the same on every run
@@ -184,3 +184,25 @@ def test_export(tmp_path, nopg_process, policy, sig):
         assert proc.returncode in (130, -sig), stderr  # -sig: see above no_partials
     if out.exists():
         torch.jit.load(str(out))
+
+
+@pytest.mark.parametrize("sig", SIGNALS, ids=lambda s: signal.Signals(s).name)
+def test_minari_export(tmp_path, monkeypatch, nopg_process, demo, sig):
+    """A dataset under its id is whole (Minari reads it) or absent; a forced replacement
+    that is stopped leaves the old dataset in place or the new one, never neither."""
+    from nopg_cli.minari_data import load_minari
+
+    root = tmp_path / "minari"
+    argv, env = nopg_process("minari", "export", demo, "--id", "sig-v0",
+                             MINARI_DATASETS_PATH=str(root))  # fmt: skip
+    assert subprocess.run(argv, env=env, cwd=REPO, capture_output=True).returncode == 0
+    proc = subprocess.Popen([*argv, "--force"], env=env, cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    stop(proc, sig, float(RNG.uniform(STARTED, 3.0)))
+    assert proc.returncode in (0, 130, -sig)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    if sig != signal.SIGKILL:
+        assert not list(root.glob(".*")), list(root.iterdir())
+    else:  # whatever a kill left, the next export tidies (test_minari) and reads on
+        subprocess.run([*argv, "--force"], env=env, cwd=REPO, check=True, capture_output=True)
+    assert load_minari("sig-v0").n == load_demos(demo).n  # the dataset is always there
