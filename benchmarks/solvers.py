@@ -160,7 +160,11 @@ def main(argv: list[str] | None = None) -> None:
     body = (
         f"{__doc__.split(chr(10) + chr(10))[1]}\n\n"
         f'`SolverConfig` "auto": LU while n ≤ 2000 and its fill ≤ {LU_MAX_FILL:,}; the first '
-        "factorisation above that hands the fit to Krylov.\n\n"
+        "factorisation above that hands the fit to Krylov. A fit's first solves use all K = 128 "
+        "candidates a row (the starts and the k* check), whose fill is above the limit in "
+        "every case here, so 'auto' solves all of them with Krylov: where the LU at k* would "
+        "have been cheaper (200–300 rows) that costs under 1 ms per update, and from 729 rows "
+        "on it saves 1.4–27 ms per update.\n\n"
         f"{table(header, rows)}\n\nWhole run: {(time.perf_counter() - t0) / 60:.1f} min.\n"
     )
     write_report(args.out, "Bellman solvers: LU against Krylov on real fits", body, threads=1)
