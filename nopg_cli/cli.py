@@ -96,7 +96,18 @@ def _interrupt(signum: int, frame: Any) -> None:
 SOURCES = ("keyboard", "script", "random", "grid")
 
 
-@main.command()
+class TaskListHelp(click.Command):
+    """``{tasks}`` in the help text becomes the task registry's list, read only when the
+    help is shown (the registry imports gymnasium)."""
+
+    def format_help_text(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        from nopg_cli.tasks import known_tasks
+
+        self.help = (self.help or "").replace("{tasks}", known_tasks())
+        super().format_help_text(ctx, formatter)
+
+
+@main.command(cls=TaskListHelp)
 @click.argument("task")
 @click.option(
     "--source",
@@ -170,7 +181,7 @@ def record(
 ) -> None:
     """Record demonstrations of TASK into one .npz, rewritten after every finished episode.
 
-    TASK is mountaincar, pendulum, cartpole, lqr or any gymnasium id with Box spaces.
+    TASK is one of {tasks}.
     Keyboard: the arrow keys drive; after an episode -> / n next, <- / r re-record,
     Esc / q stop. Ctrl+C or a crash never loses a finished episode.
     """

@@ -4,7 +4,8 @@ What every task promises the rest of nopg: Box spaces with finite action bounds,
 of the declared width from both resets, μ₀ draws of the right shape, a phase plane that maps
 back to itself, a random source whose actions lie in the bounds, a scripted source (where
 there is one) whose states stay bounded, and record (random source) → fit (2 updates) →
-eval → export end to end through the CLI. A new task is picked up by adding it to ``TASKS``.
+eval → export end to end through the CLI. A new task is a module in ``nopg_cli/tasks/`` with
+an ``@register("name")`` class: the package imports it and every test here picks it up.
 """
 
 from __future__ import annotations
@@ -21,6 +22,37 @@ NAMES = [*TASKS, "Pendulum-v1", "MountainCarContinuous-v0"]
 @pytest.fixture(params=NAMES)
 def task(request):
     return get_task(request.param)
+
+
+def test_registered_names_are_the_tasks_own():
+    assert TASKS and all(TASKS[name]().name == name for name in TASKS)
+
+
+def test_a_new_task_module_registers_itself(tmp_path, monkeypatch):
+    """Adding a task is adding one file: ``discover`` imports every module of a package, and
+    the module's ``@register`` makes its task known to ``get_task`` (and so to the CLI)."""
+    from nopg_cli.tasks import base, discover
+
+    pkg = tmp_path / "more_tasks"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "hold.py").write_text(
+        "from nopg_cli.tasks.base import Task, register\n\n\n"
+        '@register("pendulum-hold")\n'
+        "class HoldTask(Task):\n"
+        "    def __init__(self):\n"
+        '        super().__init__(name="pendulum-hold", env_id="Pendulum-v1", horizon=200)\n'
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(base, "REGISTRY", dict(base.REGISTRY))  # leave the real one alone
+    import nopg_cli.tasks as tasks
+
+    monkeypatch.setattr(tasks, "TASKS", base.REGISTRY)
+    discover("more_tasks", [str(pkg)])
+    task = tasks.get_task("pendulum-hold")
+    assert task.horizon == 200 and "pendulum-hold" in tasks.known_tasks()
+    with pytest.raises(ValueError, match="registered twice"):
+        base.register("pendulum-hold")(type(task))
 
 
 def test_spaces_and_bounds(task):

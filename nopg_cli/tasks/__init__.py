@@ -1,25 +1,34 @@
-"""The task registry: named thesis tasks, or any gymnasium id with Box spaces."""
+"""The task registry: named thesis tasks, or any gymnasium id with Box spaces.
+
+A named task is a ``Task`` subclass decorated with ``@register("name")`` in a module of this
+package; ``discover`` imports every such module, so adding a task is adding one file.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib
+import pkgutil
+from collections.abc import Iterable
 
 import gymnasium as gym
 
 from nopg_cli.errors import NopgError
-from nopg_cli.tasks.base import KeyMap, PhasePlane, Task
-from nopg_cli.tasks.cartpole import CartPoleTask
+from nopg_cli.tasks.base import REGISTRY, KeyMap, PhasePlane, Task, register
 from nopg_cli.tasks.gym_task import gym_task
-from nopg_cli.tasks.lqr import LQRTask
-from nopg_cli.tasks.mountaincar import MountainCarTask
-from nopg_cli.tasks.pendulum import PendulumTask
 
-TASKS: dict[str, Callable[[], Task]] = {
-    "mountaincar": MountainCarTask,
-    "pendulum": PendulumTask,
-    "cartpole": CartPoleTask,
-    "lqr": LQRTask,
-}
+NOT_TASKS = ("base", "gym_task")  # this package's modules that define no named task
+
+
+def discover(package: str, paths: Iterable[str]) -> None:
+    """Import every module of ``package`` (found on ``paths``) but ``NOT_TASKS``, so their
+    ``@register`` decorators run."""
+    for info in sorted(pkgutil.iter_modules(list(paths)), key=lambda m: m.name):
+        if info.name not in NOT_TASKS:
+            importlib.import_module(f"{package}.{info.name}")
+
+
+discover(__name__, __path__)
+TASKS = REGISTRY
 
 
 def known_tasks() -> str:
@@ -35,4 +44,4 @@ def get_task(name: str) -> Task:
     raise NopgError(f"unknown task {name!r}; known tasks: {known_tasks()}")
 
 
-__all__ = ["TASKS", "KeyMap", "PhasePlane", "Task", "get_task", "known_tasks"]
+__all__ = ["TASKS", "KeyMap", "PhasePlane", "Task", "get_task", "known_tasks", "register"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -17,6 +17,24 @@ import numpy as np
 from nopg_cli.errors import NopgError
 
 Policy = Callable[[np.ndarray], np.ndarray]
+TaskT = TypeVar("TaskT", bound="type[Task]")
+
+# Named tasks by name, filled by ``register`` as ``nopg_cli.tasks`` imports its modules.
+REGISTRY: dict[str, Callable[[], Task]] = {}
+
+
+def register(name: str) -> Callable[[TaskT], TaskT]:
+    """Class decorator: make a ``Task`` subclass the task called ``name``. A module in
+    ``nopg_cli/tasks/`` that uses it is found and imported by the package (no list to edit);
+    the subclass's ``name`` must be ``name`` (the conformance tests check)."""
+
+    def add(cls: TaskT) -> TaskT:
+        if name in REGISTRY:
+            raise ValueError(f"task {name!r} is registered twice")
+        REGISTRY[name] = cls
+        return cls
+
+    return add
 
 
 @dataclass(frozen=True)

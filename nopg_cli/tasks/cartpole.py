@@ -6,11 +6,12 @@ import gymnasium as gym
 import numpy as np
 
 from nopg_cli.envs import CARTPOLE_ID
-from nopg_cli.tasks.base import KeyMap, PhasePlane, Policy, Task
+from nopg_cli.tasks.base import KeyMap, PhasePlane, Policy, Task, register
 
 FALL_ANGLE = 0.25
 
 
+@register("cartpole")
 class CartPoleTask(Task):
     def __init__(self) -> None:
         super().__init__(

@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 
 from nopg_cli.envs import LQR_ID
-from nopg_cli.tasks.base import KeyMap, PhasePlane, Policy, Task
+from nopg_cli.tasks.base import KeyMap, PhasePlane, Policy, Task, register
 
 # The scripted behaviour's mean gain. Appendix B prints diag(0.7, −0.7), which is unstable
 # with its matrices (ρ(A + BK) ≈ 1.27: recordings reached |x| ≈ 790); diag(−6, −3)
@@ -15,6 +15,7 @@ K_INIT = np.diag([-6.0, -3.0])
 X0 = np.array([1.0, 1.0])
 
 
+@register("lqr")
 class LQRTask(Task):
     def __init__(self) -> None:
         super().__init__(

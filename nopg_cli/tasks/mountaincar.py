@@ -7,7 +7,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from nopg_cli.tasks.base import KeyMap, PhasePlane, Policy, Task
+from nopg_cli.tasks.base import KeyMap, PhasePlane, Policy, Task, register
 
 FLAG_X = 0.45
 
@@ -19,6 +19,7 @@ class StepPenalty(gym.RewardWrapper):
         return -1.0
 
 
+@register("mountaincar")
 class MountainCarTask(Task):
     def __init__(self) -> None:
         super().__init__(

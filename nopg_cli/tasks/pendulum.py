@@ -5,12 +5,13 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from nopg_cli.tasks.base import KeyMap, PhasePlane, Policy, Task
+from nopg_cli.tasks.base import KeyMap, PhasePlane, Policy, Task, register
 
 MAX_SPEED = 8.0
 MAX_TORQUE = 2.0
 
 
+@register("pendulum")
 class PendulumTask(Task):
     def __init__(self) -> None:
         super().__init__(
