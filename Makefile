@@ -6,7 +6,9 @@ NOPG   := $(VENV)/bin/nopg
 STAMP  := $(VENV)/.installed
 DEMO   := demo-out
 
-.PHONY: install test test-fast lint demo bench bench-quick clean
+PEERS  := .venv-peers
+
+.PHONY: install test test-fast lint demo bench bench-quick bench-peers peers-venv clean
 
 install: $(STAMP)
 
@@ -49,6 +51,19 @@ bench: install
 		--out benchmarks/results/speed_s.md
 	$(PY) -m benchmarks.results
 
+# d3rlpy pins gymnasium==1.0.0, so the peers benchmark has its own environment.
+peers-venv: $(PEERS)/.installed
+
+$(PEERS)/.installed: pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(PEERS)
+	$(PEERS)/bin/python -m pip install --quiet --upgrade pip
+	$(PEERS)/bin/python -m pip install --quiet -c constraints.txt -e . "d3rlpy==2.8.1" "gymnasium==1.0.0"
+	touch $@
+
+bench-peers: install peers-venv
+	SDL_VIDEODRIVER=dummy $(PEERS)/bin/python -m benchmarks.peers
+	$(PY) -m benchmarks.results
+
 bench-quick: install
 	mkdir -p $(DEMO)/bench
 	for b in lqr_gradient pendulum_grid mountaincar; do SDL_VIDEODRIVER=dummy $(PY) -m \
@@ -62,7 +77,7 @@ bench-quick: install
 	$(PY) -m benchmarks.results --results $(DEMO)/bench --out $(DEMO)/bench/RESULTS.md
 
 clean:
-	rm -rf $(VENV) $(DEMO) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(PEERS) $(DEMO) .pytest_cache .mypy_cache .ruff_cache
 
 # The C++ controller example (examples/cpp/policy_demo), built against the libtorch inside the
 # venv's torch wheel; run it as `examples/cpp/build/policy_demo POLICY.ts.pt < observations`.

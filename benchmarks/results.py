@@ -35,6 +35,7 @@ SECTIONS = (
     ("whole_fit", "12. Whole fit: `nopg fit` from a cold process"),
     ("trust_restarts", "13. Trust, a candidate not adopted: three restarts (mountaincar cells)"),
     ("solvers", "14. Bellman solvers: LU against Krylov on real fits"),
+    ("peers", "15. Peers: d3rlpy's BC, TD3+BC, IQL and CQL on the trust cases"),
 )
 
 

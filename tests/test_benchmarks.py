@@ -60,3 +60,27 @@ def test_results_stitches_sections_and_reroots_images(tmp_path):
     assert f"]({tmp_path.name}/pendulum_grid.png)" in text
     assert "# Pendulum\n" not in text  # its own title is replaced by the section's
     assert "Not run yet: `lqr_gradient.md` is missing." in text
+
+
+def test_peers_quick_mode_in_its_own_environment(tmp_path):
+    """The peers benchmark runs in .venv-peers (d3rlpy pins gymnasium 1.0.0): make builds it,
+    and the quick run writes a row for NOPG-D and each d3rlpy algorithm on the same data."""
+    import os
+    import subprocess
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parent.parent
+    subprocess.run(["make", "--no-print-directory", "peers-venv"], cwd=repo, check=True)
+    out = tmp_path / "peers.md"
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
+    subprocess.run(
+        [str(repo / ".venv-peers/bin/python"), "-m", "benchmarks.peers", "--quick", "--jobs",
+         "1", "--out", str(out)],
+        cwd=repo, env=env, check=True, capture_output=True,
+    )  # fmt: skip
+    text = out.read_text()
+    assert re.search(r"commit \w+.*, \d+ CPUs", text)
+    for method in ("NOPG-D", "BC", "TD3+BC", "IQL", "CQL"):
+        assert re.search(rf"^\| mountaincar, 2 demos \| {re.escape(method)} \| [01]/1 \|", text,
+                         re.M), method  # fmt: skip
+    assert "Who wins" in text

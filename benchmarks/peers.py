@@ -1,0 +1,188 @@
+"""Peers: the offline-RL algorithms a user would try instead, on the trust benchmark's data.
+
+d3rlpy 2.8 (BC, TD3+BC, IQL, CQL; continuous-action versions) against NOPG-D with the CLI's
+defaults, on ``benchmarks/trust.py``'s cases — scripted mountaincar demonstrations (2, 4,
+10; the task's action noise and ``--noise 0``), random pendulum (10³, 10⁴) and random
+cart-pole (10³, 3·10³) samples — with the same seeds, the same recorded data and the same
+evaluation (``nopg eval``'s rollouts: mountaincar 20 episodes, works = all reach the flag;
+pendulum one episode from the bottom, works = return ≥ −500; cart-pole 5 episodes, works =
+all balance 10⁴ steps). Every d3rlpy algorithm runs with its config's defaults except one
+setting each needs here: a ``MinMaxActionScaler`` on the task's action bounds (their actors
+end in tanh, so without it pendulum's ±2 and cart-pole's ±24 would be out of reach), and
+``--steps`` gradient steps (default 10⁴; d3rlpy's own examples train for 10⁵–10⁶ on D4RL).
+The transitions go in as d3rlpy's ``MDPDataset`` (observations, actions, rewards,
+terminals, timeouts): the same arrays a Minari export of the recording holds.
+
+d3rlpy pins ``gymnasium==1.0.0``, so this runs in its own environment, ``.venv-peers``
+(``make bench-peers`` creates it); nopg itself is installed there too, so NOPG's cells run in
+the same process with the same code as ``benchmarks/trust.py``.
+
+    .venv-peers/bin/python -m benchmarks.peers [--quick] [--seeds N] [--steps N] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import RESULTS, fmt_ci, record, table, write_report
+from benchmarks.trust import CASES, QUICK_CASES, Case, label, run_cell, works
+
+PEERS = ("BC", "TD3+BC", "IQL", "CQL")
+NOPG = "NOPG-D"
+
+
+def make_peer(name: str, low: np.ndarray, high: np.ndarray, seed: int):
+    import d3rlpy
+    from d3rlpy.preprocessing import MinMaxActionScaler
+
+    d3rlpy.seed(seed)
+    scaler = MinMaxActionScaler(minimum=low.astype(np.float32), maximum=high.astype(np.float32))
+    configs = {
+        "BC": d3rlpy.algos.BCConfig,
+        "TD3+BC": d3rlpy.algos.TD3PlusBCConfig,
+        "IQL": d3rlpy.algos.IQLConfig,
+        "CQL": d3rlpy.algos.CQLConfig,
+    }
+    return configs[name](action_scaler=scaler).create(device="cpu:0")
+
+
+def run_peer(case: Case, seed: int, name: str, steps: int) -> dict:
+    import d3rlpy
+    import torch
+    from d3rlpy.logging import NoopAdapterFactory
+
+    from nopg_cli.evaluate import rollout
+    from nopg_cli.tasks import get_task
+
+    torch.set_num_threads(1)
+    task = get_task(case.task)
+    noise = task.noise_std if case.noise is None else case.noise
+    how = {"episodes": case.size} if case.source == "script" else {"samples": case.size}
+    demos = record(task, case.source, seed, noise=noise, **how)
+    dataset = d3rlpy.dataset.MDPDataset(
+        observations=demos.observations.astype(np.float32),
+        actions=demos.actions.astype(np.float32),
+        rewards=demos.rewards.astype(np.float32),
+        terminals=demos.terminated.astype(np.float32),
+        timeouts=demos.truncated.astype(np.float32),
+    )
+    low, high = task.action_bounds()
+    algo = make_peer(name, low, high, seed)
+    t0 = time.perf_counter()
+    algo.fit(dataset, n_steps=steps, n_steps_per_epoch=steps, show_progress=False,
+             logger_adapter=NoopAdapterFactory(), save_interval=10**9)  # fmt: skip
+    fit_s = time.perf_counter() - t0
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return np.asarray(algo.predict(obs[None].astype(np.float32))[0], dtype=np.float64)
+
+    episodes = rollout(task, act, task.eval_episodes, seed=0)
+    s = {"return_mean": float(np.mean([e.ret for e in episodes])),
+         "length_mean": float(np.mean([e.length for e in episodes]))}  # fmt: skip
+    return {"case": case, "seed": seed, "method": name, "works": works(case.task, s, episodes),
+            "return": float(s["return_mean"]), "steps": float(s["length_mean"]),
+            "fit_s": fit_s, "grad_steps": steps}  # fmt: skip
+
+
+def run(cell: tuple[Case, int, str, int]) -> dict:
+    """One (case, seed, method, steps) cell; for NOPG-D ``steps`` is its number of updates."""
+    case, seed, method, steps = cell
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    if method == NOPG:
+        r = run_cell((case, seed, "default (pessimism 1)", steps))
+        return {**r, "method": NOPG, "grad_steps": steps}
+    return run_peer(case, seed, method, steps)
+
+
+def report(rows: list[dict], cases: tuple[Case, ...], seeds: int, steps: int) -> str:
+    methods = (NOPG, *PEERS)
+    lines = []
+    verdicts = []
+    for case in cases:
+        by = {m: [r for r in rows if r["case"] == case and r["method"] == m] for m in methods}
+        metric = "steps" if case.task == "mountaincar" else "return"
+        for m in methods:
+            rs = by[m]
+            if not rs:
+                continue
+            vals = [r[metric] for r in rs]
+            lines.append([
+                label(case), m, f"{sum(r['works'] for r in rs)}/{len(rs)}",
+                f"{fmt_ci(vals)} ({' / '.join(f'{v:.0f}' for v in vals)})",
+                f"{np.mean([r['fit_s'] for r in rs]):.0f}", rs[0]["grad_steps"],
+            ])  # fmt: skip
+        verdicts.append(verdict(case, by, metric))
+    header = ("case", "method", "works", "steps (mc) / return", "train s", "gradient steps")
+    updates = next((r["grad_steps"] for r in rows if r["method"] == NOPG), 500)
+    return (
+        f"{__doc__.split(chr(10) + chr(10))[0]}\n\n{seeds} seed(s) per cell (data and fit seed "
+        f"alike), d3rlpy {steps} gradient steps, NOPG-D {updates} updates; mean ± 95% t-interval "
+        "over seeds, per-seed values in brackets; 'train s' is the wall time of one fit on "
+        "one torch thread, on 2 cores shared with the other jobs.\n\n"
+        f"{table(header, lines)}\n\nWho wins, per case (most seeds that work, then the better "
+        "mean):\n\n" + "\n".join(f"- {v}" for v in verdicts) + "\n"
+    )
+
+
+def verdict(case: Case, by: dict[str, list[dict]], metric: str) -> str:
+    better = min if metric == "steps" else max
+    score = {m: (sum(r["works"] for r in rs), np.mean([r[metric] for r in rs]))
+             for m, rs in by.items() if rs}  # fmt: skip
+    best_works = max(w for w, _ in score.values())
+    top = [m for m, (w, _) in score.items() if w == best_works]
+    win = better(top, key=lambda m: score[m][1])
+    peers = {m: v for m, v in score.items() if m != NOPG}
+    best_peer = max(peers, key=lambda m: (peers[m][0], -peers[m][1] if metric == "steps"
+                                          else peers[m][1]))  # fmt: skip
+    unit = "steps" if metric == "steps" else "return"
+    ours, theirs = score[NOPG], score[best_peer]
+    return (f"{label(case)}: **{win}**; NOPG-D works {ours[0]}, mean {ours[1]:.0f} {unit}; "
+            f"best peer {best_peer} works {theirs[0]}, mean {theirs[1]:.0f} "
+            f"({ours[1] - theirs[1]:+.0f})")  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> None:
+    from concurrent.futures import ProcessPoolExecutor
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--quick", action="store_true", help="one mountaincar cell, 1 seed, 200 steps, 20 updates"
+    )
+    p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default 5; quick 1)")
+    p.add_argument("--steps", type=int, default=None, help="d3rlpy gradient steps (10⁴)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="cells at once")
+    p.add_argument("--cases", default=None, help="comma-separated indices of trust's cases")
+    p.add_argument("--out", type=Path, default=RESULTS / "peers.md")
+    args = p.parse_args(argv)
+    seeds = args.seeds or (1 if args.quick else 5)
+    steps = args.steps or (200 if args.quick else 10_000)
+    cases = QUICK_CASES[:1] if args.quick else CASES
+    if args.cases:
+        cases = tuple(CASES[int(i)] for i in args.cases.split(","))
+    updates = 20 if args.quick else 500
+    cells = [(c, s, m, updates if m == NOPG else steps)
+             for c in cases for s in range(seeds) for m in (NOPG, *PEERS)]  # fmt: skip
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        rows = []
+        for r in pool.map(run, cells):
+            rows.append(r)
+            print(
+                f"{label(r['case'])} seed {r['seed']} {r['method']}: works {r['works']}, "
+                f"return {r['return']:.1f}, {r['fit_s']:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+    body = report(rows, cases, seeds, steps)
+    body += f"\nWhole run: {(time.perf_counter() - t0) / 60:.1f} min on {args.jobs} jobs.\n"
+    write_report(args.out, "Peers: d3rlpy's offline RL on the trust cases", body, threads=1)
+
+
+if __name__ == "__main__":
+    main()
