@@ -184,6 +184,8 @@ def record(
     TASK is one of {tasks}.
     Keyboard: the arrow keys drive; after an episode -> / n next, <- / r re-record,
     Esc / q stop. Ctrl+C or a crash never loses a finished episode.
+    \f
+    (Long because click passes each option as a parameter; the work is ``_run_source``.)
     """
     from nopg_cli.record import headless
     from nopg_cli.record.session import Session
@@ -197,7 +199,7 @@ def record(
     if out is None:
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         out = Path("demos") / f"{t.name.replace('/', '_')}-{source}-{stamp}.npz"
-    shape = None
+    shape = None  # parsed before the session so that a bad grid writes nothing
     if source == "grid":
         try:
             shape = headless.parse_grid(grid_spec)
@@ -215,22 +217,7 @@ def record(
         **({"grid": grid_spec} if shape else {}),
     )
     try:
-        if source == "keyboard":
-            from nopg_cli.record.keyboard import KeyboardRecorder
-
-            _require_display()
-
-            KeyboardRecorder(session, episodes=episodes, noise=noise, rng=rng, fps=fps).run()
-        elif source == "script":
-            headless.record_script(session, episodes, noise, rng)
-        elif source == "random":
-            headless.record_random(session, samples, noise, rng)
-        else:
-            assert shape is not None
-            try:
-                headless.record_grid(session, shape, noise, rng)
-            except ValueError as e:
-                raise NopgError(str(e)) from None
+        _run_source(session, source, episodes, samples, shape, noise, rng, fps)
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)
     with deferred_signals():  # a second Ctrl+C waits for the last episodes to reach the disk
@@ -239,6 +226,36 @@ def record(
         click.echo("nothing recorded", err=True)
         sys.exit(1)
     click.echo(f"wrote {out}: {session.saved} episodes, {session.saved_transitions} transitions")
+
+
+def _run_source(
+    session: Any,
+    source: str,
+    episodes: int,
+    samples: int,
+    shape: tuple[int, ...] | None,
+    noise: float,
+    rng: np.random.Generator,
+    fps: float | None,
+) -> None:
+    """Record from ``source`` into ``session`` until its budget (or the person) says stop."""
+    from nopg_cli.record import headless
+
+    if source == "keyboard":
+        from nopg_cli.record.keyboard import KeyboardRecorder
+
+        _require_display()
+        KeyboardRecorder(session, episodes=episodes, noise=noise, rng=rng, fps=fps).run()
+    elif source == "script":
+        headless.record_script(session, episodes, noise, rng)
+    elif source == "random":
+        headless.record_random(session, samples, noise, rng)
+    else:
+        assert shape is not None
+        try:
+            headless.record_grid(session, shape, noise, rng)
+        except ValueError as e:
+            raise NopgError(str(e)) from None
 
 
 def _require_display() -> None:
@@ -386,6 +403,8 @@ def evaluate_cmd(
     Prints returns (95% CI), success rate and length next to the model's own estimate J_hat
     (same discounting), a warning where J_hat overrates the rollouts, and the share of the
     model's predicted decisions taken where the demonstrations do not support them.
+    \f
+    (Long because click passes each option as a parameter.)
     """
     from nopg_cli.evaluate import build_eval_data
     from nopg_cli.policy import load_policy
@@ -555,27 +574,7 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
 def fit(
-    files: tuple[Path, ...],
-    variant: str,
-    out: Path | None,
-    iterations: int,
-    lr: float,
-    gamma: float | None,
-    seed: int,
-    device: str,
-    precision: str,
-    solver: str,
-    k: int | None,
-    kl_delta: float,
-    candidates: int,
-    state_bandwidth: str | None,
-    action_bandwidth: str | None,
-    state_factor: str | None,
-    action_factor: str | None,
-    pessimism: float,
-    support_bandwidth: str | None,
-    force: bool,
-    quiet: bool,
+    files: tuple[Path, ...], out: Path | None, force: bool, quiet: bool, **options: Any
 ) -> None:
     """Learn a policy from demonstration FILES (one task; minari:ID for a local Minari
     dataset) with NOPG.
@@ -585,40 +584,23 @@ def fit(
     the policy so far; during the preparation before them it stops with nothing written.
     """
     from nopg_cli.demos import load_many
-    from nopg_cli.fit import FitConfig, run_fit
+    from nopg_cli.fit import run_fit
     from nopg_cli.policy import save_fitted
     from nopg_cli.tasks import get_task
 
     demos = load_many(files)
     task = get_task(demos.task)
+    variant = options["variant"]
     out = out or Path("policies") / f"{task.name.replace('/', '_')}-nopg-{variant}.pt"
     refuse_own_input(out, files)
     refuse_existing(out, force)
     check_writable(out)  # before minutes of fitting, not after
-    if device == "cuda":
+    if options["device"] == "cuda":
         import torch
 
         if not torch.cuda.is_available():
             raise NopgError("--device cuda: no CUDA device is available")
-    cfg = FitConfig(
-        variant=variant,
-        iterations=iterations,
-        lr=lr,
-        gamma=gamma,
-        seed=seed,
-        k=k,
-        kl_delta=kl_delta,
-        candidates=candidates,
-        state_bandwidth=_floats(state_bandwidth),
-        action_bandwidth=_floats(action_bandwidth),
-        state_factor=_floats(state_factor),
-        action_factor=_floats(action_factor),
-        device=device,
-        precision=precision,
-        solver=solver,
-        pessimism=pessimism,
-        support_bandwidth=_floats(support_bandwidth),
-    )
+    cfg = _fit_config(options)
     try:
         pf, state = run_fit(demos, task, cfg, progress=not quiet)
     except KeyboardInterrupt:
@@ -639,6 +621,24 @@ def fit(
         click.echo(f"stopped early: {state.stop_reason}; saved the last good policy", err=True)
         if state.stop_reason != "interrupted":
             sys.exit(1)
+
+
+# fit's options that take comma-separated numbers (one per dimension).
+LIST_OPTIONS = (
+    "state_bandwidth",
+    "action_bandwidth",
+    "state_factor",
+    "action_factor",
+    "support_bandwidth",
+)
+
+
+def _fit_config(options: dict[str, Any]) -> Any:
+    """``FitConfig`` from fit's options: each is named after its field (a test checks)."""
+    from nopg_cli.fit import FitConfig
+
+    values: dict[str, Any] = {k: _floats(v) if k in LIST_OPTIONS else v for k, v in options.items()}
+    return FitConfig(**values)
 
 
 def _fmt(values: list[float]) -> str:

@@ -381,7 +381,7 @@ def _parse_metadata(raw: np.ndarray, path: Path) -> dict[str, Any]:
 
 def validate(demos: Demos, path: str | Path | None = None) -> None:
     """Check shapes, finiteness and episode structure; raise ``NopgError`` on the first
-    problem."""
+    problem. Long because it is one check after another, each with its own message."""
     arrays = demos.arrays()
     for k, a in arrays.items():
         if a.ndim != NDIM[k]:

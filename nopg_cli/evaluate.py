@@ -108,6 +108,8 @@ def rollout(
 
     With ``render``, frames are kept for the first ``render_episodes`` episodes and at most
     ``max_frames`` steps of each: a 10⁴-step cart-pole episode would otherwise hold GBs.
+    Long because the step loop keeps several per-step records together (observations,
+    actions, rewards, frames); a helper would have to pass them all back.
     """
     rng = np.random.default_rng(seed)
     if render:  # rgb_array frames never need a window; without this SDL may complain
@@ -300,7 +302,10 @@ def build_eval_data(
     rollouts: bool = True,
     map_size: int = 64,
 ) -> EvalData:
-    """Roll out (unless ``rollouts`` is False) and gather everything eval prints and draws."""
+    """Roll out (unless ``rollouts`` is False) and gather everything eval prints and draws.
+
+    Long because it fills one summary dict key by key, each key one line of ``eval``'s
+    report; ``report.eval_summary`` reads them in the same order."""
     eps = (
         rollout(task, policy_actions(pf.net, sample, seed), episodes, seed, horizon, render)
         if rollouts

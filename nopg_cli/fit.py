@@ -230,15 +230,9 @@ def _check_reach(h: np.ndarray, x: np.ndarray, what: str, demos: Demos) -> None:
         )
 
 
-def prepare(
-    demos: Demos,
-    task: Task,
-    cfg: FitConfig,
-    rng: np.random.Generator,
-    mu0: np.ndarray | None = None,
-) -> Prepared:
-    """Bandwidths, μ₀ draws (unless given, (N0, dS)) and the state neighbourhoods
-    (Algorithm 1's inputs)."""
+def _check_fits_task(demos: Demos, task: Task) -> None:
+    """``NopgError`` unless the data are a recording of ``task``: ≥ 2 transitions, the
+    task's observation and action widths, actions inside its bounds."""
     S, A = demos.observations, demos.actions
     if demos.n < 2:
         raise NopgError(
@@ -258,13 +252,24 @@ def prepare(
             f"bounds [{task_low[dim]:g}, {task_high[dim]:g}]: not a recording of this task",
             demos.files[0] if len(demos.files) == 1 else None,
         )
-    low, high = policy_bounds(task, A)
     obs_dim = task.spaces()[0].shape[0]
     if S.shape[1] != obs_dim:
         raise NopgError(
             f"observations have {S.shape[1]} dimensions, task {task.name} has {obs_dim}"
         )
-    gamma = task.gamma if cfg.gamma is None else cfg.gamma
+
+
+def _base_bandwidths(
+    S: np.ndarray,
+    A: np.ndarray,
+    cfg: FitConfig,
+    rng: np.random.Generator,
+    task_low: np.ndarray,
+    task_high: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """h_s (dS,), h_a (dA,) and the support kernel's h (dA,) before the action widening, and
+    the user's --action-bandwidth (None: chosen here): cross-validated where not given, the
+    action one floored and made isotropic in the task's bounds, --state-factor applied."""
     dS = S.shape[1]
     hs_over = _per_dim(cfg.state_bandwidth, dS, "--state-bandwidth")
     ha_over = _per_dim(cfg.action_bandwidth, A.shape[1], "--action-bandwidth")
@@ -290,6 +295,26 @@ def prepare(
     sf = _per_dim(cfg.state_factor, dS, "--state-factor")
     if sf is not None:
         h_s = h_s * sf
+    return h_s, h_a, h_support, ha_over
+
+
+def prepare(
+    demos: Demos,
+    task: Task,
+    cfg: FitConfig,
+    rng: np.random.Generator,
+    mu0: np.ndarray | None = None,
+) -> Prepared:
+    """Bandwidths, μ₀ draws (unless given, (N0, dS)) and the state neighbourhoods
+    (Algorithm 1's inputs). Long because its steps depend on each other in this order
+    (neighbours need h_s, the widening needs the neighbours, the support kernel the
+    widening); the checks and the first bandwidths are their own functions."""
+    S, A = demos.observations, demos.actions
+    _check_fits_task(demos, task)
+    low, high = policy_bounds(task, A)
+    task_low, task_high = task.action_bounds()
+    gamma = task.gamma if cfg.gamma is None else cfg.gamma
+    h_s, h_a, h_support, ha_over = _base_bandwidths(S, A, cfg, rng, task_low, task_high)
     _check_reach(h_s, np.concatenate([S, demos.next_observations]), "state", demos)
     if mu0 is None:
         mu0 = task.sample_mu0(rng, cfg.mc_mu0)
@@ -501,7 +526,9 @@ def optimise(
 ) -> tuple[Updater, FitState, int, Evaluation, dict[str, Any]]:
     """Adam on one model's Ĵ from ``choose_start``'s policy. Returns the updater (its net
     holding the policy to keep), the loop's state, the final k, that policy's evaluation
-    (with its off-data share) and what it tried."""
+    (with its off-data share) and what it tried. Long because the loop's stops (NaN,
+    Ctrl+C), the ascent guard and the k* re-check share its locals; the start
+    (``choose_start``) and the guard (``AscentGuard``) are already their own."""
     low, high = prep.action_low, prep.action_high
     net = make_policy(cfg.variant, demos.observations, low, high, cfg.seed)
     up = Updater(prep, net, cfg, demos.n)
@@ -566,24 +593,23 @@ def optimise(
     return up, state, k, final, info
 
 
-def run_fit(
-    demos: Demos, task: Task, cfg: FitConfig, *, progress: bool = True
-) -> tuple[PolicyFile, FitState]:
-    """Fit a policy; Ctrl+C or a NaN stops early and keeps the last good policy.
+Fit = tuple["Updater", FitState, int, Evaluation, dict[str, Any]]
 
-    With pessimism > 0 and ``cfg.rival``, Eq. 34's model is fitted too, from its own random
-    start, and its policy is kept instead when the *pessimistic* model rates it higher: the
-    optimistic model explores further from the data, the pessimistic one judges.
-    """
-    t0 = time.perf_counter()
-    rng = np.random.default_rng(cfg.seed)
-    prep = prepare(demos, task, cfg, rng)
-    low, high = prep.action_low, prep.action_high
-    desc = "nopg fit" if cfg.pessimism == 0 or not cfg.rival else "nopg fit, pessimistic"
-    t_prep = time.perf_counter()
-    up, state, k, final, info = optimise(prep, demos, task, cfg, progress, desc)
-    spent = {key: info.pop(key) for key in ("start_s", "updates_s")}
-    solves = info.pop("solves")
+
+def _restarts(
+    prep: Prepared,
+    demos: Demos,
+    task: Task,
+    cfg: FitConfig,
+    progress: bool,
+    desc: str,
+    fit: Fit,
+    spent: dict[str, float],
+    solves: dict[str, int],
+) -> tuple[Fit, dict[str, int]]:
+    """``cfg.restarts`` − 1 more fits from seeds seed + 1, ...; the one with the best final Ĵ
+    is kept (with its own starts and bounds). Adds their times to ``spent``."""
+    up, state, k, final, info = fit
     tried, kept = [], 0
     for r in range(1, cfg.restarts):
         if state.stop_reason is not None:
@@ -596,31 +622,76 @@ def run_fit(
             solves[method] = solves.get(method, 0) + count
         tried.append(fit_r[3].j_hat)
         if fit_r[1].stop_reason is None and fit_r[3].j_hat > final.j_hat:
-            (up, state, k, final, info), kept = fit_r, r  # its own starts and bounds too
+            (up, state, k, final, info), kept = fit_r, r
         if fit_r[1].stop_reason == "interrupted":
             state.stop_reason = "interrupted"
     if tried:
         info["restart_j_hats"], info["restart_kept"] = tried, kept
+    return (up, state, k, final, info), solves
+
+
+def _rival(
+    prep: Prepared,
+    demos: Demos,
+    task: Task,
+    cfg: FitConfig,
+    progress: bool,
+    up: Updater,
+    state: FitState,
+    k: int,
+    final: Evaluation,
+    info: dict[str, Any],
+) -> Evaluation:
+    """``cfg.rival``: fit Eq. 34's model from its own start and keep its policy (in
+    ``up.net``) when the pessimistic model rates it higher; returns the kept evaluation."""
+    net = up.net
+    sup0 = replace(prep.support, beta=0.0)
+    prep0 = replace(prep, model=replace(prep.model, support=sup0), support=sup0)
+    cfg0 = replace(cfg, pessimism=0.0)
+    up0, state0, *_ = optimise(prep0, demos, task, cfg0, progress, "nopg fit, Eq. 34 rival")
+    own = copy_state(net)
+    net.load_state_dict(up0.net.state_dict())
+    rival = up.evaluate(k, grad=False, support=True)
+    info["rival_j_hat"] = rival.j_hat
+    info["own_j_hat"] = final.j_hat
+    if state0.stop_reason is None and rival.j_hat > final.j_hat:
+        final, info["chosen"] = rival, "eq34"
+        state.history += [{**h, "rival": 1.0} for h in state0.history]
+    else:
+        net.load_state_dict(own)
+    if state0.stop_reason == "interrupted":
+        state.stop_reason = "interrupted"
+    return final
+
+
+def run_fit(
+    demos: Demos, task: Task, cfg: FitConfig, *, progress: bool = True
+) -> tuple[PolicyFile, FitState]:
+    """Fit a policy; Ctrl+C or a NaN stops early and keeps the last good policy.
+
+    With pessimism > 0 and ``cfg.rival``, Eq. 34's model is fitted too, from its own random
+    start, and its policy is kept instead when the *pessimistic* model rates it higher: the
+    optimistic model explores further from the data, the pessimistic one judges. Long
+    because it assembles the policy file (metadata, timings, model snapshot) from every
+    phase; the phases themselves are ``prepare``, ``optimise``, ``_restarts``, ``_rival``.
+    """
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(cfg.seed)
+    prep = prepare(demos, task, cfg, rng)
+    low, high = prep.action_low, prep.action_high
+    desc = "nopg fit" if cfg.pessimism == 0 or not cfg.rival else "nopg fit, pessimistic"
+    t_prep = time.perf_counter()
+    up, state, k, final, info = optimise(prep, demos, task, cfg, progress, desc)
+    spent = {key: info.pop(key) for key in ("start_s", "updates_s")}
+    solves = info.pop("solves")
+    (up, state, k, final, info), solves = _restarts(
+        prep, demos, task, cfg, progress, desc, (up, state, k, final, info), spent, solves
+    )
     t_opt = time.perf_counter()
     net = up.net
     info["chosen"] = "pessimistic" if prep.model.pessimistic else "eq34"
     if prep.model.pessimistic and cfg.rival and state.stop_reason is None:
-        sup0 = replace(prep.support, beta=0.0)
-        prep0 = replace(prep, model=replace(prep.model, support=sup0), support=sup0)
-        cfg0 = replace(cfg, pessimism=0.0)
-        up0, state0, *_ = optimise(prep0, demos, task, cfg0, progress, "nopg fit, Eq. 34 rival")
-        own = copy_state(net)
-        net.load_state_dict(up0.net.state_dict())
-        rival = up.evaluate(k, grad=False, support=True)
-        info["rival_j_hat"] = rival.j_hat
-        info["own_j_hat"] = final.j_hat
-        if state0.stop_reason is None and rival.j_hat > final.j_hat:
-            final, info["chosen"] = rival, "eq34"
-            state.history += [{**h, "rival": 1.0} for h in state0.history]
-        else:
-            net.load_state_dict(own)
-        if state0.stop_reason == "interrupted":
-            state.stop_reason = "interrupted"
+        final = _rival(prep, demos, task, cfg, progress, up, state, k, final, info)
     bounds = info.pop("truncation_bound")
     bounds["final"] = up.bound()
     net.to("cpu")

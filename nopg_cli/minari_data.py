@@ -78,10 +78,6 @@ def export_minari(demos: Demos, dataset_id: str, *, force: bool = False) -> Path
     An existing dataset under that id is refused unless ``force``, and then replaced only
     once the new one is complete; never when one of ``demos.files`` lies inside it.
     """
-    import gymnasium as gym
-    from minari.data_collector.episode_buffer import EpisodeBuffer
-    from minari.dataset.minari_storage import MinariStorage
-
     target = dataset_dir(dataset_id)
     if target.parent.is_dir():
         _recover(target)
@@ -95,43 +91,8 @@ def export_minari(demos: Demos, dataset_id: str, *, force: bool = False) -> Path
     target.parent.mkdir(parents=True, exist_ok=True)
     side = target.with_name(f".{target.name}.partial-{os.getpid()}")
     shutil.rmtree(side, ignore_errors=True)
-    env_id = demos.metadata.get("env_id")
-    spec = gym.spec(env_id) if isinstance(env_id, str) and env_id in gym.registry else None
-    act_low, act_high = _action_bounds(demos)
     try:
-        side.mkdir()
-        storage = MinariStorage.new(
-            side / "data",
-            observation_space=gym.spaces.Box(-np.inf, np.inf, (demos.state_dim,), np.float64),
-            action_space=gym.spaces.Box(act_low, act_high, dtype=np.float64),
-            env_spec=spec,
-            data_format="hdf5",
-        )
-        storage.update_metadata(
-            {
-                "dataset_id": dataset_id,
-                "minari_version": _minari_version(),
-                "algorithm_name": f"nopg record --source {demos.metadata.get('source')}",
-                "description": (
-                    f"{demos.n_episodes} episodes ({demos.n} transitions) of nopg-cli's "
-                    f"{demos.task!r} task, action noise std "
-                    f"{demos.metadata.get('action_noise_std')}"
-                ),
-                "nopg": demos.metadata,
-            }
-        )
-        obs, nxt = demos.observations, demos.next_observations
-        storage.update_episodes(
-            EpisodeBuffer(
-                id=i,
-                observations=np.concatenate([obs[sl], nxt[sl][-1:]]),
-                actions=demos.actions[sl],
-                rewards=demos.rewards[sl],
-                terminations=demos.terminated[sl],
-                truncations=demos.truncated[sl],
-            )
-            for i, sl in enumerate(demos.episode_slices())
-        )
+        _write_dataset(side / "data", demos, dataset_id)
         with deferred_signals():  # the old dataset goes only once the new one is in place
             old = None
             if target.exists():
@@ -144,6 +105,49 @@ def export_minari(demos: Demos, dataset_id: str, *, force: bool = False) -> Path
         shutil.rmtree(side, ignore_errors=True)
         raise
     return target
+
+
+def _write_dataset(data: Path, demos: Demos, dataset_id: str) -> None:
+    """Minari's files for ``demos`` in the new folder ``data`` (``<dataset>/data``)."""
+    import gymnasium as gym
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+    from minari.dataset.minari_storage import MinariStorage
+
+    env_id = demos.metadata.get("env_id")
+    spec = gym.spec(env_id) if isinstance(env_id, str) and env_id in gym.registry else None
+    act_low, act_high = _action_bounds(demos)
+    data.parent.mkdir()
+    storage = MinariStorage.new(
+        data,
+        observation_space=gym.spaces.Box(-np.inf, np.inf, (demos.state_dim,), np.float64),
+        action_space=gym.spaces.Box(act_low, act_high, dtype=np.float64),
+        env_spec=spec,
+        data_format="hdf5",
+    )
+    storage.update_metadata(
+        {
+            "dataset_id": dataset_id,
+            "minari_version": _minari_version(),
+            "algorithm_name": f"nopg record --source {demos.metadata.get('source')}",
+            "description": (
+                f"{demos.n_episodes} episodes ({demos.n} transitions) of nopg-cli's "
+                f"{demos.task!r} task, action noise std {demos.metadata.get('action_noise_std')}"
+            ),
+            "nopg": demos.metadata,
+        }
+    )
+    obs, nxt = demos.observations, demos.next_observations
+    storage.update_episodes(
+        EpisodeBuffer(
+            id=i,
+            observations=np.concatenate([obs[sl], nxt[sl][-1:]]),
+            actions=demos.actions[sl],
+            rewards=demos.rewards[sl],
+            terminations=demos.terminated[sl],
+            truncations=demos.truncated[sl],
+        )
+        for i, sl in enumerate(demos.episode_slices())
+    )
 
 
 def _recover(target: Path) -> None:

@@ -224,7 +224,9 @@ def load_policy(path: str | Path, *, need_model: bool = True) -> PolicyFile:
     """Read a policy file safely (``weights_only=True``); ``NopgError`` names any problem.
 
     ``need_model=False`` accepts a file without the NOPG model snapshot (only the network is
-    needed, e.g. to export it)."""
+    needed, e.g. to export it). Long because each way a hostile or damaged file can fail
+    (not a zip, a pickle, a demonstration file, wrong version, missing or NaN arrays) gets
+    its own check and one-line message, in the order a reader meets them."""
     path = Path(path)
     if not path.is_file():
         raise NopgError("no such file" if not path.exists() else "not a file", path)
@@ -344,7 +346,9 @@ METADATA_TYPES: dict[str, Any] = {
 
 
 def _check_consistent(pf: PolicyFile, need_model: bool) -> None:
-    """``ValueError`` where a (hand-edited) file's metadata disagrees with its arrays."""
+    """``ValueError`` where a (hand-edited) file's metadata disagrees with its arrays.
+
+    Long because it is a list of independent checks, one per field and array shape."""
     meta, net = pf.metadata, pf.net
     for key, ok in METADATA_TYPES.items():
         if key in meta and not ok(meta[key]):

@@ -74,7 +74,9 @@ THIN_WARNING = 0.10
 
 
 def eval_summary(name: str, summary: dict[str, float | str | None]) -> str:
-    """The eval table: measured returns next to the model's own predictions."""
+    """The eval table: measured returns next to the model's own predictions.
+
+    Long because it is the report itself, one line (and its warning) after another."""
 
     def num(key: str, fmt: str = ".1f") -> str:
         v = summary.get(key)

@@ -176,7 +176,10 @@ def log_episode(
     maps: PhaseMaps | None,
     labels: tuple[str, ...],
 ) -> None:
-    """One episode on the ``step`` timeline: frames, phase-plane path and state, time series."""
+    """One episode on the ``step`` timeline: frames, phase-plane path and state, time series.
+
+    Long because each Rerun entity is logged where its data are at hand, in the order the
+    viewer's panels show them."""
     import rerun as rr
 
     base = f"episodes/{e}"

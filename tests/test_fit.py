@@ -543,3 +543,12 @@ def test_fit_options_default_to_fit_config():
     choices = {p.name: tuple(p.type.choices) for p in fit_cmd.params if hasattr(p.type, "choices")}
     assert set(choices["solver"]) == set(SOLVERS) and set(choices["precision"]) == set(PRECISIONS)
     assert "init" not in choices or set(choices["init"]) == set(INITS)
+
+
+def test_rival_fit_keeps_the_policy_the_pessimistic_model_rates_higher(tmp_path):
+    demos, task = grid_demos(tmp_path)
+    pf, _ = run_fit(demos, task, FitConfig(iterations=3, rival=True), progress=False)
+    sel = pf.metadata["selection"]
+    assert {"rival_j_hat", "own_j_hat"} <= set(sel)
+    kept = sel["rival_j_hat"] if sel["chosen"] == "eq34" else sel["own_j_hat"]
+    assert kept == max(sel["rival_j_hat"], sel["own_j_hat"]) == pf.metadata["j_hat"]

@@ -399,6 +399,9 @@ def evaluate(
     A pessimistic model (``model.support.beta`` > 0) solves with P̂′ = diag(1 − λ)P̂ and
     r′ = r + γλV_halt, and its surrogate adds, per row, −γμᵢ((P̂q)ᵢ − V_halt) ∂λᵢ/∂a to
     the P̂ term's pull, which it scales by (1 − λᵢ).
+
+    Long because Algorithm 1's lines run here in their order on shared intermediates
+    (rows, leak, P̂′, q, μ); the per-variant parts are ``Variant.rows`` and ``p_term``.
     """
     # The policy computes in float64; a float32 model takes its actions cast (differentiably).
     act_next, act_mu0 = act_next.to(model.dtype), act_mu0.to(model.dtype)
