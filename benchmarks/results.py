@@ -24,18 +24,17 @@ SECTIONS = (
     ("mountaincar", "5. MountainCar, suboptimal demonstrations (Fig. 11, 13)"),
     ("speed", "6. Speed and scale (NOPG-D)"),
     ("speed_s", "7. Speed and scale (NOPG-S)"),
-    ("trust", "8. Trust: working controllers and honest warnings (the default model)"),
-    ("trust_eq34", "9. Trust, the same cases with Eq. 34's model (pessimism 0)"),
+    ("trust", "8. Trust: working controllers and honest warnings (the default and Eq. 34)"),
     (
         "trust_candidate_a",
-        "10. Trust, a dropped candidate: cloned start, CV's support kernel, "
+        "9. Trust, a dropped candidate: cloned start, CV's support kernel, "
         "V_halt = r_min/(1 − γ) (the defaults at commit 5f6b30f)",
     ),
-    ("trust_candidate_s", "11. Trust, a dropped candidate: NOPG-S as the default variant"),
-    ("whole_fit", "12. Whole fit: `nopg fit` from a cold process"),
-    ("trust_restarts", "13. Trust, a candidate not adopted: three restarts (mountaincar cells)"),
-    ("solvers", "14. Bellman solvers: LU against Krylov on real fits"),
-    ("peers", "15. Peers: d3rlpy's BC, TD3+BC, IQL and CQL on the trust cases"),
+    ("trust_candidate_s", "10. Trust, a dropped candidate: NOPG-S as the default variant"),
+    ("whole_fit", "11. Whole fit: `nopg fit` from a cold process"),
+    ("trust_restarts", "12. Trust, a candidate not adopted: three restarts (mountaincar cells)"),
+    ("solvers", "13. Bellman solvers: LU against Krylov on real fits"),
+    ("peers", "14. Peers: d3rlpy's BC, TD3+BC, IQL and CQL on the trust cases"),
 )
 
 
