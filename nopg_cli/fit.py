@@ -163,12 +163,16 @@ def _per_dim(values: tuple[float, ...] | None, d: int, name: str) -> np.ndarray 
     return np.asarray(values, dtype=np.float64)
 
 
-def data_warnings(demos: Demos, gamma: float) -> list[str]:
+def data_warnings(demos: Demos, gamma: float, task: Task | None = None) -> list[str]:
     """What makes these data unable to rank policies, in words (empty if nothing does).
 
     With one reward value and no terminal transition, q = r/(1 − γ) for every sample, so
     Ĵ is the same for every policy and its gradient is 0: the fit keeps its initial policy
-    (e.g. mountaincar demonstrations that never reach the flag).
+    (e.g. mountaincar demonstrations that never reach the flag). And where the recorded
+    failures (episodes that end in a state the task counts as failed) come later than the
+    discount's horizon 1/(1 − γ), a failure weighs little in any return: random cart-pole
+    data fall after ≈ 330 steps at γ = 0.99 (100 steps), and every fitted policy is rated
+    at the 1/(1 − γ) ceiling whether or not it falls (benchmarks/results/trust.md).
     """
     r = demos.rewards
     if demos.n and not demos.terminated.any() and np.ptp(r) == 0:
@@ -177,6 +181,22 @@ def data_warnings(demos: Demos, gamma: float) -> list[str]:
             f"policy has the same model return {r[0] / (1 - gamma):.4g}: nothing to learn "
             "(add demonstrations that reach the goal or fail)"
         ]
+    horizon = 1.0 / (1.0 - gamma)
+    if task is not None:
+        ends = [(sl.stop - 1, sl.stop - sl.start) for sl in demos.episode_slices()]
+        falls = [
+            length
+            for last, length in ends
+            if demos.terminated[last] and task.success(True, False, length) is False
+        ]
+        if falls and float(np.median(falls)) > horizon:
+            return [
+                f"the recorded failures come after {np.median(falls):.0f} steps (median of "
+                f"{len(falls)}), beyond the discount's horizon 1/(1 - gamma) = {horizon:.0f} "
+                "steps: J_hat cannot tell a policy that fails that late from one that never "
+                "fails (nopg eval shows which; record episodes that fail sooner, or fit with "
+                "--gamma closer to 1)"
+            ]
     return []
 
 
@@ -842,7 +862,7 @@ def _metadata(demos, task, cfg, prep, k, state, j_hat, low, high) -> dict[str, A
         "history": state.history,
         "stop_reason": state.stop_reason,
         "backtracks": state.backtracks,
-        "warnings": data_warnings(demos, prep.gamma),
+        "warnings": data_warnings(demos, prep.gamma, task),
         "config": asdict(cfg),
         "package_version": __version__,
         "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),

@@ -552,3 +552,17 @@ def test_rival_fit_keeps_the_policy_the_pessimistic_model_rates_higher(tmp_path)
     assert {"rival_j_hat", "own_j_hat"} <= set(sel)
     kept = sel["rival_j_hat"] if sel["chosen"] == "eq34" else sel["own_j_hat"]
     assert kept == max(sel["rival_j_hat"], sel["own_j_hat"]) == pf.metadata["j_hat"]
+
+
+def test_data_warn_when_failures_come_after_the_discount_horizon():
+    """Random cart-pole data fall after ≈ 260 steps, γ = 0.99 sees ≈ 100: fit says Ĵ cannot
+    tell a late fall from none. Mountaincar's terminal states are successes: no warning."""
+    from benchmarks.common import record
+    from nopg_cli.fit import data_warnings
+
+    cart = get_task("cartpole")
+    falls = data_warnings(record(cart, "random", 0, samples=1000), cart.gamma, cart)
+    assert len(falls) == 1 and "horizon 1/(1 - gamma) = 100 steps" in falls[0]
+    assert data_warnings(record(cart, "random", 0, samples=1000), 0.999, cart) == []
+    mc = get_task("mountaincar")
+    assert data_warnings(record(mc, "script", 0, episodes=2), mc.gamma, mc) == []
