@@ -43,7 +43,8 @@ demo: install
 
 # The thesis' experiments (benchmarks/results/*.md + PNGs, stitched into
 # benchmarks/RESULTS.md): three hours or so on 2 cores (trust.py alone about one). bench-quick
-# is the smoke run.
+# is the smoke run. trust.py and peers.py spread their cells over a process pool, or over Ray
+# with --backend ray (RAY_ADDRESS=... sends them to an existing cluster).
 BENCHES := lqr_gradient pendulum_grid random_data mountaincar trust speed whole_fit solvers
 bench: install
 	for b in $(BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b || exit 1; done

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.cells import BACKENDS, run_cells
 from benchmarks.common import RESULTS, fmt_ci, record, table, write_report
 from benchmarks.trust import CASES, QUICK_CASES, Case, label, run_cell, works
 
@@ -148,8 +149,6 @@ def verdict(case: Case, by: dict[str, list[dict]], metric: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from concurrent.futures import ProcessPoolExecutor
-
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
         "--quick", action="store_true", help="one mountaincar cell, 1 seed, 200 steps, 20 updates"
@@ -158,6 +157,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=None, help="d3rlpy gradient steps (10⁴)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="cells at once")
     p.add_argument("--cases", default=None, help="comma-separated indices of trust's cases")
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default=None,
+        help="pool or ray (default ray iff RAY_ADDRESS)",
+    )
     p.add_argument("--out", type=Path, default=RESULTS / "peers.md")
     args = p.parse_args(argv)
     seeds = args.seeds or (1 if args.quick else 5)
@@ -169,16 +174,15 @@ def main(argv: list[str] | None = None) -> None:
     cells = [(c, s, m, updates if m == NOPG else steps)
              for c in cases for s in range(seeds) for m in (NOPG, *PEERS)]  # fmt: skip
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        rows = []
-        for r in pool.map(run, cells):
-            rows.append(r)
-            print(
-                f"{label(r['case'])} seed {r['seed']} {r['method']}: works {r['works']}, "
-                f"return {r['return']:.1f}, {r['fit_s']:.0f} s",
-                file=sys.stderr,
-                flush=True,
-            )
+    rows = []
+    for r in run_cells(run, cells, args.jobs, args.backend):
+        rows.append(r)
+        print(
+            f"{label(r['case'])} seed {r['seed']} {r['method']}: works {r['works']}, "
+            f"return {r['return']:.1f}, {r['fit_s']:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
     body = report(rows, cases, seeds, steps)
     body += f"\nWhole run: {(time.perf_counter() - t0) / 60:.1f} min on {args.jobs} jobs.\n"
     write_report(args.out, "Peers: d3rlpy's offline RL on the trust cases", body, threads=1)

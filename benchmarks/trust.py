@@ -24,12 +24,12 @@ import os
 import sys
 import time
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.cells import BACKENDS, run_cells
 from benchmarks.common import RESULTS, fmt_ci, record, table, write_report
 from nopg_cli.report import THIN_WARNING
 
@@ -202,6 +202,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--iterations", type=int, default=None, help="updates (default 500)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="cells at once")
     p.add_argument("--cases", default=None, help="comma-separated case indices to run")
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default=None,
+        help="pool or ray (default: ray if RAY_ADDRESS)",
+    )
     p.add_argument("--out", type=Path, default=None, help="report path")
     p.add_argument(
         "--settings",
@@ -222,17 +228,16 @@ def main(argv: list[str] | None = None) -> None:
     cells = [(c, s, name, iterations) for c in cases for name in settings for s in range(seeds)]
     # Longest cells first, so the pool's last cell is a short one.
     cells.sort(key=lambda x: -x[0].size * (10 if x[0].task != "mountaincar" else 1000))
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        rows = []
-        for r in pool.map(run_cell, cells):
-            rows.append(r)
-            print(
-                f"{label(r['case'])} seed {r['seed']} {r['setting']}: works "
-                f"{r['works']}, return {r['return']:.1f}, Ĵ {r['j_hat']:.1f}, flagged "
-                f"{r['fit_flag'] or r['eval_flag']}, {r['fit_s']:.0f} s",
-                file=sys.stderr,
-                flush=True,
-            )
+    rows = []
+    for r in run_cells(run_cell, cells, args.jobs, args.backend):
+        rows.append(r)
+        print(
+            f"{label(r['case'])} seed {r['seed']} {r['setting']}: works "
+            f"{r['works']}, return {r['return']:.1f}, Ĵ {r['j_hat']:.1f}, flagged "
+            f"{r['fit_flag'] or r['eval_flag']}, {r['fit_s']:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
     rows.sort(key=lambda r: (cases.index(r["case"]), settings.index(r["setting"]), r["seed"]))
     write_report(
         out,

@@ -84,3 +84,29 @@ def test_peers_quick_mode_in_its_own_environment(tmp_path):
         assert re.search(rf"^\| mountaincar, 2 demos \| {re.escape(method)} \| [01]/1 \|", text,
                          re.M), method  # fmt: skip
     assert "Who wins" in text
+
+
+def test_trust_quick_on_ray_equals_the_process_pool(tmp_path, monkeypatch):
+    """Every cell seeds itself, so a local Ray gives the pool's table (wall seconds aside)."""
+    from benchmarks import trust
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    tables = {}
+    for backend in ("pool", "ray"):
+        out = tmp_path / f"{backend}.md"
+        trust.main(["--quick", "--jobs", "2", "--backend", backend, "--out", str(out)])
+        rows = [line.split(" | ") for line in out.read_text().splitlines() if line.startswith("| ")]
+        tables[backend] = [row[:-1] for row in rows]  # the last column is the fit's wall time
+    assert len(tables["pool"]) >= 4 and tables["ray"] == tables["pool"]
+
+
+def test_run_cells_keeps_the_cells_order_on_every_backend():
+    import posixpath
+
+    from benchmarks.cells import run_cells
+
+    cells = [f"cell/{i}" for i in range(7)]
+    for backend in ("pool", "ray"):
+        assert list(run_cells(posixpath.basename, cells, 2, backend)) == [str(i) for i in range(7)]
+    with pytest.raises(ValueError, match="backend"):
+        list(run_cells(posixpath.basename, cells, 1, "dask"))
