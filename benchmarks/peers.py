@@ -86,7 +86,7 @@ def run_peer(case: Case, seed: int, name: str, steps: int) -> dict:
     episodes = rollout(task, act, task.eval_episodes, seed=0)
     s = {"return_mean": float(np.mean([e.ret for e in episodes])),
          "length_mean": float(np.mean([e.length for e in episodes]))}  # fmt: skip
-    return {"case": case, "seed": seed, "method": name, "works": works(case.task, s, episodes),
+    return {"case": case, "seed": seed, "method": name, "works": works(case.task, episodes),
             "return": float(s["return_mean"]), "steps": float(s["length_mean"]),
             "fit_s": fit_s, "grad_steps": steps}  # fmt: skip
 

@@ -68,11 +68,11 @@ def label(c: Case) -> str:
     return f"{c.task}, {what}{noise}"
 
 
-def works(task: str, summary: dict, episodes) -> bool:
+def works(task: str, episodes) -> bool:
     if task == "mountaincar":
         return all(bool(e.success) for e in episodes)
     if task == "pendulum":
-        return float(summary["return_mean"]) >= -500.0
+        return float(np.mean([e.ret for e in episodes])) >= -500.0
     return all(e.length >= 10_000 for e in episodes)
 
 
@@ -96,25 +96,27 @@ def run_cell(args: tuple[Case, int, str, int]) -> dict:
     fit_s = time.perf_counter() - t0
     data = build_eval_data(pf, task, episodes=task.eval_episodes, seed=0)
     s = data.summary
+    assert s.return_mean is not None and s.length_mean is not None
+    assert s.discounted_mean is not None
     eval_flags = {
-        "overrated": s.get("overrated_by") is not None,
-        "failed episodes": s.get("failed_episodes") is not None,
-        "off-data visits": float(s.get("thin_mass") or 0.0) > THIN_WARNING,
+        "overrated": s.overrated_by is not None,
+        "failed episodes": s.failed_episodes is not None,
+        "off-data visits": float(s.thin_mass or 0.0) > THIN_WARNING,
         # eval prints this one only beside a failure or an overrated Ĵ (``report``).
-        "thin rollout states": float(s.get("rollout_thin") or 0.0) > THIN_WARNING
-        and (s.get("overrated_by") is not None or s.get("failed_episodes") is not None),
+        "thin rollout states": float(s.rollout_thin or 0.0) > THIN_WARNING
+        and (s.overrated_by is not None or s.failed_episodes is not None),
     }
     return {
         "case": case,
         "seed": seed,
         "setting": setting,
         "chosen": pf.metadata["selection"]["chosen"],
-        "works": works(case.task, s, data.episodes),
-        "return": float(s["return_mean"]),
-        "steps": float(s["length_mean"]),
-        "success": s.get("success_rate"),
+        "works": works(case.task, data.episodes),
+        "return": s.return_mean,
+        "steps": s.length_mean,
+        "success": s.success_rate,
         "j_hat": float(pf.metadata["j_hat"]),
-        "discounted": float(s["discounted_mean"]),
+        "discounted": s.discounted_mean,
         "off_data": float(pf.metadata["support"]["off_data"] or 0.0),
         "fit_flag": bool(pf.metadata["warnings"]),
         "eval_flag": any(eval_flags.values()),

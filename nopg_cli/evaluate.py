@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -66,6 +66,40 @@ class PhaseMaps:
 
 
 @dataclass
+class EvalSummary:
+    """The numbers ``nopg eval`` reports. The model's: Ĵ, γ and ``thin_mass`` (the share
+    of its predicted decisions taken off the data). The rollouts' (None without them):
+    returns, success, length, discounted return, and the three warnings' measures —
+    ``overrated_by`` (Ĵ above the discounted return beyond tolerance), ``failed_episodes``,
+    ``rollout_thin`` (share of visited states where the data are thin)."""
+
+    j_hat: float
+    gamma: float
+    thin_mass: float | None = None
+    episodes: int | None = None
+    return_mean: float | None = None
+    return_ci95: float | None = None
+    return_min: float | None = None
+    return_max: float | None = None
+    length_mean: float | None = None
+    success_rate: float | None = None
+    discounted_mean: float | None = None
+    discounted_ci95: float | None = None
+    overrated_by: float | None = None
+    failed_episodes: int | None = None
+    rollout_thin: float | None = None
+
+    @property
+    def rolled_out(self) -> bool:
+        return self.episodes is not None
+
+    def items(self) -> list[tuple[str, float | int | None]]:
+        """(name, value) of every number, rollout ones only when there were rollouts."""
+        pairs = [(f.name, getattr(self, f.name)) for f in fields(self)]
+        return [(k, v) for k, v in pairs if self.rolled_out or k in ("j_hat", "gamma", "thin_mass")]
+
+
+@dataclass
 class EvalData:
     """Everything ``nopg eval`` shows: rollouts, their phase-plane paths, the maps, the
     training history stored in the policy file, and the summary numbers."""
@@ -76,7 +110,7 @@ class EvalData:
     phase_paths: list[np.ndarray]  # per episode (T+1, 2), empty without a phase plane
     maps: PhaseMaps | None
     history: list[dict[str, float]]
-    summary: dict[str, float | str | None]
+    summary: EvalSummary
 
 
 def policy_actions(net: PolicyNet, sample: bool = False, seed: int = 0) -> ActionFn:
@@ -250,18 +284,17 @@ def support_off_data(pf: PolicyFile, seed: int = 0) -> float | None:
     return off_data_share(u0, mu, u, float(meta["gamma"]))
 
 
-def model_preview(pf: PolicyFile) -> dict[str, float | str | None]:
+def model_preview(pf: PolicyFile) -> EvalSummary:
     """What the model predicts with no rollout: Ĵ and the share of the policy's predicted
     decisions taken where the demonstrations do not support them (``support_off_data``;
     older files: the joint-density ``thin_mass`` with the fit's widened bandwidths)."""
     m = pf.model
-    out: dict[str, float | str | None] = {
-        "j_hat": float(pf.metadata.get("j_hat", float("nan"))),
-        "gamma": float(pf.metadata["gamma"]),
-    }
+    out = EvalSummary(
+        j_hat=float(pf.metadata.get("j_hat", float("nan"))), gamma=float(pf.metadata["gamma"])
+    )
     off = support_off_data(pf)
     if off is not None:
-        out["thin_mass"] = off
+        out.thin_mass = off
     elif "support_next_states" in m:
         nxt = m["support_next_states"]
         with torch.no_grad():
@@ -269,7 +302,7 @@ def model_preview(pf: PolicyFile) -> dict[str, float | str | None]:
         h = np.concatenate([m["h_s"].numpy(), m["h_a"].numpy()])
         support = np.concatenate([m["support_states"].numpy(), m["support_actions"].numpy()], 1)
         queries = np.concatenate([nxt.numpy(), act.numpy()], axis=1)
-        out["thin_mass"] = thin_mass(m["mu"].numpy(), queries, support, h)
+        out.thin_mass = thin_mass(m["mu"].numpy(), queries, support, h)
     return out
 
 
@@ -304,7 +337,7 @@ def build_eval_data(
 ) -> EvalData:
     """Roll out (unless ``rollouts`` is False) and gather everything eval prints and draws.
 
-    Long because it fills one summary dict key by key, each key one line of ``eval``'s
+    Long because it fills the ``EvalSummary`` field by field, each one line of ``eval``'s
     report; ``report.eval_summary`` reads them in the same order."""
     eps = (
         rollout(task, policy_actions(pf.net, sample, seed), episodes, seed, horizon, render)
@@ -319,23 +352,19 @@ def build_eval_data(
         returns = np.array([e.ret for e in eps])
         mean, half = mean_ci95(returns)
         flags = [e.success for e in eps if e.success is not None]
-        summary.update(
-            episodes=len(eps),
-            return_mean=mean,
-            return_ci95=half,
-            return_min=float(returns.min()),
-            return_max=float(returns.max()),
-            length_mean=float(np.mean([e.length for e in eps])),
-            success_rate=float(np.mean(flags)) if flags else None,
-        )
+        summary.episodes = len(eps)
+        summary.return_mean, summary.return_ci95 = mean, half
+        summary.return_min, summary.return_max = float(returns.min()), float(returns.max())
+        summary.length_mean = float(np.mean([e.length for e in eps]))
+        summary.success_rate = float(np.mean(flags)) if flags else None
         disc_mean, disc_half = mean_ci95(np.array([e.discounted(gamma) for e in eps]))
-        summary.update(discounted_mean=disc_mean, discounted_ci95=disc_half)
-        summary["overrated_by"] = overrated_by(pf.metadata, disc_mean, disc_half)
+        summary.discounted_mean, summary.discounted_ci95 = disc_mean, disc_half
+        summary.overrated_by = overrated_by(pf.metadata, disc_mean, disc_half)
         if flags and not all(flags):
-            summary["failed_episodes"] = float(len(flags) - sum(flags))
+            summary.failed_episodes = len(flags) - sum(flags)
         if "support_states" in pf.model:
             visited = np.concatenate([e.observations for e in eps])
-            summary["rollout_thin"] = thin_fraction(
+            summary.rollout_thin = thin_fraction(
                 visited, pf.model["support_states"].numpy(), pf.model["h_s"].numpy()
             )
     return EvalData(

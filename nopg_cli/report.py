@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from nopg_cli.demos import Demos
+
+if TYPE_CHECKING:
+    from nopg_cli.evaluate import EvalSummary
 
 
 def table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
@@ -73,74 +77,66 @@ def demos_summary(parts: Sequence[Demos], merged: Demos | None = None) -> str:
 THIN_WARNING = 0.10
 
 
-def eval_summary(name: str, summary: dict[str, float | str | None]) -> str:
+def eval_summary(name: str, summary: EvalSummary) -> str:
     """The eval table: measured returns next to the model's own predictions.
 
     Long because it is the report itself, one line (and its warning) after another."""
+    s = summary
 
-    def num(key: str, fmt: str = ".1f") -> str:
-        v = summary.get(key)
+    def num(v: float | None, fmt: str = ".1f") -> str:
         return "-" if v is None else f"{float(v):{fmt}}"
 
-    def ci(key: str, fmt: str = ".1f") -> str:
+    def ci(v: float | None, fmt: str = ".1f") -> str:
         # One episode has no interval; "± 0.0" would claim a certain mean.
-        one = summary.get("episodes") is not None and float(summary["episodes"] or 0) < 2
-        return " (1 episode: no interval)" if one else f" ± {num(key, fmt)}"
+        one = s.episodes is not None and s.episodes < 2
+        return " (1 episode: no interval)" if one else f" ± {num(v, fmt)}"
 
+    gamma = num(s.gamma, "g")
     rows = []
-    if "episodes" in summary:
+    if s.rolled_out:
         rows += [
-            ["episodes", num("episodes", ".0f")],
-            ["return mean ± 95% CI", f"{num('return_mean')}{ci('return_ci95')}"],
-            ["return min / max", f"{num('return_min')} / {num('return_max')}"],
+            ["episodes", num(s.episodes, ".0f")],
+            ["return mean ± 95% CI", f"{num(s.return_mean)}{ci(s.return_ci95)}"],
+            ["return min / max", f"{num(s.return_min)} / {num(s.return_max)}"],
+            ["success rate", "-" if s.success_rate is None else f"{100 * s.success_rate:.0f}%"],
+            ["mean length", num(s.length_mean)],
             [
-                "success rate",
-                "-"
-                if summary.get("success_rate") is None
-                else f"{100 * float(summary['success_rate'] or 0):.0f}%",
-            ],
-            ["mean length", num("length_mean")],
-            [
-                f"discounted return (γ={num('gamma', 'g')}) ± 95% CI",
-                f"{num('discounted_mean', '.4g')}{ci('discounted_ci95', '.2g')}",
+                f"discounted return (γ={gamma}) ± 95% CI",
+                f"{num(s.discounted_mean, '.4g')}{ci(s.discounted_ci95, '.2g')}",
             ],
         ]
-    rows.append([f"model's J_hat (γ={num('gamma', 'g')})", num("j_hat", ".4g")])
-    thin = summary.get("thin_mass")
-    if thin is not None:
-        rows.append(["predicted visits acting off the data", f"{100 * float(thin):.1f}%"])
-    visited = summary.get("rollout_thin")
-    if visited is not None:
-        rows.append(["rollout states where data are thin", f"{100 * float(visited):.1f}%"])
+    rows.append([f"model's J_hat (γ={gamma})", num(s.j_hat, ".4g")])
+    if s.thin_mass is not None:
+        rows.append(["predicted visits acting off the data", f"{100 * s.thin_mass:.1f}%"])
+    if s.rollout_thin is not None:
+        rows.append(["rollout states where data are thin", f"{100 * s.rollout_thin:.1f}%"])
     out = f"{name}\n" + table(["", "value"], rows)
-    if thin is not None and float(thin) > THIN_WARNING:
+    if s.thin_mass is not None and s.thin_mass > THIN_WARNING:
         out += (
-            f"\nwarning: the model predicts {100 * float(thin):.0f}% of the policy's visits "
+            f"\nwarning: the model predicts {100 * s.thin_mass:.0f}% of the policy's visits "
             "acting where no demonstration acted alike: it leads the system outside the "
             "data's support, so J_hat is an extrapolation there"
         )
-    failed = summary.get("failed_episodes")
-    if failed is not None:
+    if s.failed_episodes is not None:
         out += (
-            f"\nwarning: {float(failed):.0f} of {num('episodes', '.0f')} episodes fail the "
+            f"\nwarning: {s.failed_episodes} of {num(s.episodes, '.0f')} episodes fail the "
             "task's success test"
         )
-    over = summary.get("overrated_by")
-    if over is not None:
+    if s.overrated_by is not None:
         out += (
-            f"\nwarning: the model overrates this policy by {float(over):.4g} (J_hat "
-            f"{num('j_hat', '.4g')} against a discounted return of "
-            f"{num('discounted_mean', '.4g')}): it acts where the demonstrations mislead the "
+            f"\nwarning: the model overrates this policy by {s.overrated_by:.4g} (J_hat "
+            f"{num(s.j_hat, '.4g')} against a discounted return of "
+            f"{num(s.discounted_mean, '.4g')}): it acts where the demonstrations mislead the "
             "model; record demonstrations where the policy goes (nopg eval --png shows where) "
             "and fit again"
         )
     # Thin rollout states alone are no fault: a policy better than its demonstrator goes
     # where they never went (benchmarks/trust.py: the only warning on 8 of 31 working
     # policies). Next to a failure or an overrated J_hat they say where to record more.
-    troubled = failed is not None or over is not None
-    if visited is not None and float(visited) > THIN_WARNING and troubled:
+    troubled = s.failed_episodes is not None or s.overrated_by is not None
+    if s.rollout_thin is not None and s.rollout_thin > THIN_WARNING and troubled:
         out += (
-            f"\nwarning: {100 * float(visited):.0f}% of the states the rollouts visited lie "
+            f"\nwarning: {100 * s.rollout_thin:.0f}% of the states the rollouts visited lie "
             "where the demonstrations are thin: record there"
         )
     return out

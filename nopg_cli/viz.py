@@ -259,7 +259,7 @@ def log_history(rec: rr.RecordingStream, history: list[dict[str, float]]) -> Non
 def summary_markdown(data: EvalData) -> str:
     """The summary numbers as a Markdown table."""
     rows = ["| quantity | value |", "|---|---|"]
-    for key, value in data.summary.items():
+    for key, value in data.summary.items():  # the rollout numbers only after rollouts
         shown = f"{value:.6g}" if isinstance(value, float) else ("—" if value is None else value)
         rows.append(f"| {key} | {shown} |")
     return f"# nopg eval: {data.task}\n\n" + "\n".join(rows) + "\n"

@@ -91,11 +91,11 @@ def test_summary_numbers(mc_policy):
     data = build_eval_data(pf, task, episodes=3, seed=1)
     s = data.summary
     returns = [e.ret for e in data.episodes]
-    assert s["return_mean"] == pytest.approx(np.mean(returns))
-    assert s["return_min"] == min(returns) and s["return_max"] == max(returns)
-    assert s["success_rate"] == np.mean([e.success for e in data.episodes])
-    assert 0.0 <= s["thin_mass"] <= 1.0 and math.isfinite(s["j_hat"])
-    assert 0.0 <= s["rollout_thin"] <= 1.0
+    assert s.return_mean == pytest.approx(np.mean(returns))
+    assert s.return_min == min(returns) and s.return_max == max(returns)
+    assert s.success_rate == np.mean([e.success for e in data.episodes])
+    assert 0.0 <= s.thin_mass <= 1.0 and math.isfinite(s.j_hat)
+    assert 0.0 <= s.rollout_thin <= 1.0
     assert len(data.phase_paths) == 3 and data.phase_paths[0].shape[1] == 2
 
 
@@ -186,7 +186,7 @@ def test_eval_warns_when_the_model_overrates_the_policy(mc_policy, tmp_path, cli
     data = build_eval_data(pf, task, episodes=3, seed=0)
     meta = dict(pf.metadata)
     top = meta["support"]["top_value"]
-    meta["j_hat"] = top if claimed == "top" else data.summary["discounted_mean"]
+    meta["j_hat"] = top if claimed == "top" else data.summary.discounted_mean
     path = save_policy(tmp_path / f"{claimed}.pt", PolicyFile(pf.net, meta, pf.model))
     r = cli("eval", path, "--episodes", "3")
     assert r.exit_code == 0, r.output

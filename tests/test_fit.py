@@ -439,7 +439,7 @@ def test_pessimistic_fit_does_not_stall_where_eq34_does():
     assert all(e.success for e in results[1.0].episodes)
     stalled = results[0.0]
     assert not any(e.success for e in stalled.episodes)
-    assert stalled.summary["overrated_by"] is not None
+    assert stalled.summary.overrated_by is not None
 
 
 def test_pessimistic_fit_reports_its_bandwidth_sensitivity(tmp_path, monkeypatch):

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from nopg_cli import plots, viz
-from nopg_cli.evaluate import Episode, EvalData, PhaseMaps
+from nopg_cli.evaluate import Episode, EvalData, EvalSummary, PhaseMaps
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 LENGTHS = (5, 7)
@@ -117,7 +117,7 @@ def synthetic_eval(
         phase_paths=[e.observations.copy() for e in episodes],
         maps=phase if maps else None,
         history=[{"update": i, "j_hat": -10.0 + i, "k": 4.0} for i in range(3)] if history else [],
-        summary={"j_hat": -3.5, "episodes": 2, "success_rate": None},
+        summary=EvalSummary(j_hat=-3.5, gamma=0.9, episodes=2),
     )
 
 
