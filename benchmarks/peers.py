@@ -66,7 +66,9 @@ def run_peer(case: Case, seed: int, name: str, steps: int) -> dict:
     noise = task.noise_std if case.noise is None else case.noise
     how = {"episodes": case.size} if case.source == "script" else {"samples": case.size}
     demos = record(task, case.source, seed, noise=noise, **how)
+    # Keyboard actions (−1 / 0 / +1) would make d3rlpy guess a discrete action space.
     dataset = d3rlpy.dataset.MDPDataset(
+        action_space=d3rlpy.constants.ActionSpace.CONTINUOUS,
         observations=demos.observations.astype(np.float32),
         actions=demos.actions.astype(np.float32),
         rewards=demos.rewards.astype(np.float32),

@@ -474,3 +474,25 @@ def test_block_scores_are_heldout_logliks_per_factor(block):
         trial[block[0] : block[1]] = f
         want = heldout_loglik(x, floor_bandwidths(base * trial, x), folds)
         assert got[t] == pytest.approx(want, rel=1e-12, abs=1e-12)
+
+
+def test_worker_thread_survives_a_fork():
+    """A process forked after the worker thread started (a benchmark pool forked from a
+    test runner that fitted) gets a worker of its own instead of waiting on a thread that
+    was not copied: the trust benchmark's quick run hung in CI without this."""
+    import multiprocessing as mp
+
+    from nopg_cli.nopg.threads import by_halves, worker
+
+    assert worker().submit(int, "7").result() == 7  # the parent's thread exists now
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        out = pool.apply_async(_halves_in_child).get(timeout=60)
+    np.testing.assert_array_equal(out, np.arange(5000) * 2)
+    assert by_halves(lambda r: r * 2, np.arange(5000)).shape == (5000,)
+
+
+def _halves_in_child() -> np.ndarray:
+    from nopg_cli.nopg.threads import by_halves
+
+    return by_halves(lambda r: r * 2, np.arange(5000))

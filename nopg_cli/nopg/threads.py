@@ -7,18 +7,24 @@ job is sequential in itself, so results do not depend on how the threads are sch
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 _POOL: ThreadPoolExecutor | None = None
+_PID = 0  # the process that made _POOL
 
 
 def worker() -> ThreadPoolExecutor:
-    global _POOL
-    if _POOL is None:
+    """The shared worker, made on first use in each process. A process forked after a fit
+    (a benchmark's pool, a test runner) inherits the executor but not its thread, so a job
+    it submitted would wait forever: the child makes its own."""
+    global _POOL, _PID
+    if _POOL is None or _PID != os.getpid():
         _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nopg")
+        _PID = os.getpid()
     return _POOL
 
 
