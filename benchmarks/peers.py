@@ -147,7 +147,8 @@ def verdict(case: Case, by: dict[str, list[dict]], metric: str) -> str:
     ours, theirs = score[NOPG], score[best_peer]
     return (f"{label(case)}: **{win}**; NOPG-D works {ours[0]}, mean {ours[1]:.0f} {unit}; "
             f"best peer {best_peer} works {theirs[0]}, mean {theirs[1]:.0f} "
-            f"({ours[1] - theirs[1]:+.0f})")  # fmt: skip
+            f"(NOPG-D − peer: {ours[1] - theirs[1]:+.0f}; "
+            f"{'fewer steps' if metric == 'steps' else 'a higher return'} is better)")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> None:
