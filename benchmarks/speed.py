@@ -28,7 +28,7 @@ from typing import Any
 
 from benchmarks.common import RESULTS, figure, record, table, write_report
 
-FULL_N = (1_000, 3_000, 10_000, 30_000, 100_000)
+FULL_N = (1_000, 3_000, 4_000, 10_000, 30_000, 100_000)  # 4000: issue 12 asks ≤ 20 ms
 QUICK_N = (1_000, 10_000)
 COLUMNS = (  # (header, key of measure()'s result, format)
     ("n", "n", "{}"),
