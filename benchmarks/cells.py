@@ -9,12 +9,24 @@ Ray is a benchmark dependency (the ``bench`` extra), never imported by nopg itse
 
 from __future__ import annotations
 
+import argparse
 import os
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 BACKENDS = ("pool", "ray")
+
+
+def add_cell_arguments(p: argparse.ArgumentParser) -> None:
+    """``--jobs`` and ``--backend``, the two options every cell-based benchmark takes."""
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="cells at once")
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default=None,
+        help="pool or ray (default: ray if RAY_ADDRESS)",
+    )
 
 
 def default_backend() -> str:

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.cells import BACKENDS, run_cells
+from benchmarks.cells import add_cell_arguments, run_cells
 from benchmarks.common import RESULTS, fmt_ci, record, table, write_report
 from benchmarks.trust import CASES, QUICK_CASES, Case, label, run_cell, works
 
@@ -158,14 +158,8 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default 5; quick 1)")
     p.add_argument("--steps", type=int, default=None, help="d3rlpy gradient steps (10⁴)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="cells at once")
+    add_cell_arguments(p)
     p.add_argument("--cases", default=None, help="comma-separated indices of trust's cases")
-    p.add_argument(
-        "--backend",
-        choices=BACKENDS,
-        default=None,
-        help="pool or ray (default ray iff RAY_ADDRESS)",
-    )
     p.add_argument("--out", type=Path, default=RESULTS / "peers.md")
     args = p.parse_args(argv)
     seeds = args.seeds or (1 if args.quick else 5)

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.cells import BACKENDS, run_cells
+from benchmarks.cells import add_cell_arguments, run_cells
 from benchmarks.common import RESULTS, fmt_ci, record, table, write_report
 from nopg_cli.report import THIN_WARNING
 
@@ -202,14 +202,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--quick", action="store_true", help="two mountaincar cells, 1 seed, 50 updates")
     p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default 5; quick 1)")
     p.add_argument("--iterations", type=int, default=None, help="updates (default 500)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="cells at once")
+    add_cell_arguments(p)
     p.add_argument("--cases", default=None, help="comma-separated case indices to run")
-    p.add_argument(
-        "--backend",
-        choices=BACKENDS,
-        default=None,
-        help="pool or ray (default: ray if RAY_ADDRESS)",
-    )
     p.add_argument("--out", type=Path, default=None, help="report path")
     p.add_argument(
         "--settings",

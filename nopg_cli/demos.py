@@ -442,9 +442,9 @@ def load_many(paths: Sequence[str | Path]) -> Demos:
 
 def load_source(arg: str | Path) -> Demos:
     """One demonstration file, or a local Minari dataset given as ``minari:ID``."""
-    if str(arg).startswith("minari:"):
-        from nopg_cli.minari_data import load_minari
+    from nopg_cli.minari_data import is_minari, load_minari  # minari_data imports this module
 
+    if is_minari(arg):
         return load_minari(str(arg))
     return load_demos(arg)
 

@@ -17,11 +17,10 @@ from tqdm import tqdm
 from nopg_cli import __version__
 from nopg_cli.demos import MAX_MAGNITUDE, MAX_REACH, Demos
 from nopg_cli.errors import NopgError
-from nopg_cli.nopg import solve
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_actions
 from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import Evaluation, Model, build_model, evaluate, row_bound
-from nopg_cli.nopg.solve import SOLVERS, SolverConfig, make_solver
+from nopg_cli.nopg.solve import DIRECT_MAX_N, SOLVERS, SolverConfig, make_solver
 from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k
 from nopg_cli.nopg.support import (
     SUPPORT_RATIO,
@@ -53,8 +52,7 @@ def kernel_dtype(precision: str, n: int) -> torch.dtype:
     and μ.
     """
     if precision == "auto":
-        # Read at call time: a test (or user) that moves the threshold moves both sides.
-        return torch.float32 if n > solve.DIRECT_MAX_N else torch.float64
+        return torch.float32 if n > DIRECT_MAX_N else torch.float64
     return torch.float32 if precision == "float32" else torch.float64
 
 

@@ -46,7 +46,7 @@ MAX_STEPS = 50_000_000  # transitions in one imported dataset: ~ several GB of f
 ID_RE = re.compile(r"(?:[\w.-]+/)*[\w.-]+-v\d+")
 
 
-def is_minari(arg: str | os.PathLike) -> bool:
+def is_minari(arg: str | os.PathLike[str]) -> bool:
     """Whether a command-line data argument names a Minari dataset (``minari:ID``)."""
     return str(arg).startswith(PREFIX)
 
@@ -190,22 +190,21 @@ def dataset_files(arg: str) -> list[Path]:
 def load_minari(arg: str) -> Demos:
     """The demonstrations of local Minari dataset ``minari:ID`` (or a bare ``ID``)."""
     dataset_id = arg.removeprefix(PREFIX)
-    folder = dataset_dir(dataset_id)
-    data = folder / "data"
-    if not (data / METADATA_FILE).is_file():
+    meta_file, data_file = dataset_files(dataset_id)
+    if not meta_file.is_file():
         raise NopgError(
             f"no local Minari dataset {dataset_id!r} under {datasets_root()} (nopg never "
             f"downloads; fetch it with `minari download {dataset_id}`, or set "
             "MINARI_DATASETS_PATH)"
         )
-    meta = _read_metadata(data / METADATA_FILE)
+    meta = _read_metadata(meta_file)
     name = f"{PREFIX}{dataset_id}"
     fmt = meta.get("data_format")
     if fmt != "hdf5":
         raise NopgError(f"{name}: data format {fmt!r} is not supported (only hdf5)")
     obs_dim = _box_dim(meta.get("observation_space"), "observation", name)
     act_dim = _box_dim(meta.get("action_space"), "action", name)
-    episodes = list(_read_episodes(data / DATA_FILE, name, obs_dim, act_dim))
+    episodes = list(_read_episodes(data_file, name, obs_dim, act_dim))
     if not episodes:
         raise NopgError(f"{name}: the dataset holds no transitions")
     metadata = meta.get("nopg")

@@ -273,9 +273,9 @@ class KrylovSolver:
 class AutoSolver:
     """``SolverConfig.method == "auto"``: exact LU while it is cheap, Krylov once it is not.
 
-    An LU's cost is set by its fill, not by n: on two mountaincar demonstrations (n = 837,
-    k = 42) SuperLU's factors grow to ~50× Λ's entries and a factorisation costs more than a
-    whole Krylov update at 10³ random pendulum transitions (benchmarks/results/solvers.md).
+    An LU's cost is set by its fill, not by n (benchmarks/results/solvers.md): at 300 rows
+    with 12 000 entries in L + U it costs what a warm Krylov solve does; on four mountaincar
+    demonstrations (1439 rows, k = 40) its factors hold 5× Λ's entries and it costs 4.5×.
     So the fill of each factorisation is measured, and the first one above
     ``lu_max_fill`` hands the rest of the fit to Krylov, which the warm starts (fed all
     along) then start well. The choice depends only on P̂'s sparsity pattern, never on a
