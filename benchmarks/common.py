@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nopg_cli.demos import Demos, from_episodes
+from nopg_cli.demos import Demos
 from nopg_cli.record import headless
-from nopg_cli.record.session import Session
 from nopg_cli.tasks import Task, get_task
 
 
@@ -22,25 +21,7 @@ def record(task: Task | str, source: str, seed: int, noise: float = 0.0, **how) 
     """Demos from a headless source, in process: ``how`` is ``episodes=`` (script),
     ``samples=`` (random) or ``shape=`` (grid)."""
     task = get_task(task) if isinstance(task, str) else task
-    rng = np.random.default_rng(seed)
-    session = Session(
-        task,
-        None,  # in memory: no file
-        force=True,
-        source=source,
-        action_noise_std=noise,
-        seed=seed,
-        fps=0.0,
-    )
-    if source == "script":
-        headless.record_script(session, how["episodes"], noise, rng)
-    elif source == "random":
-        headless.record_random(session, how["samples"], noise, rng)
-    elif source == "grid":
-        headless.record_grid(session, how["shape"], noise, rng)
-    else:
-        raise ValueError(f"unknown source {source!r}")
-    return from_episodes(session.episodes, session.metadata)
+    return headless.in_memory(task, source, seed, noise, **how)
 
 
 def figure(size: tuple[float, float] = (6.4, 4.4)):

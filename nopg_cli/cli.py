@@ -246,15 +246,13 @@ def _run_source(
 
         _require_display()
         KeyboardRecorder(session, episodes=episodes, noise=noise, rng=rng, fps=fps).run()
-    elif source == "script":
-        headless.record_script(session, episodes, noise, rng)
-    elif source == "random":
-        headless.record_random(session, samples, noise, rng)
     else:
-        assert shape is not None
+        eps = headless.source_episodes(
+            session.task, source, noise, rng, episodes=episodes, samples=samples, shape=shape
+        )
         try:
-            headless.record_grid(session, shape, noise, rng)
-        except ValueError as e:
+            headless.record(session, eps, save_each=source != "grid")
+        except ValueError as e:  # a grid shape the task cannot use
             raise NopgError(str(e)) from None
 
 

@@ -216,13 +216,13 @@ def _policy_draws(
 
 def phase_maps(pf: PolicyFile, task: Task, size: int = 64, seed: int = 0) -> PhaseMaps | None:
     """V̂ and μ̂ on a size × size grid over the task's phase plane, or None without one."""
-    plane = task.phase_plane()
+    plane = task.phase_plane
     if plane is None or "support_states" not in pf.model:
         return None
     (lu, u0, u1), (lv, v0, v1) = plane.axes
     u, v = np.linspace(u0, u1, size), np.linspace(v0, v1, size)
     uu, vv = np.meshgrid(u, v)  # (size_v, size_u)
-    obs = task.phase_to_obs(np.stack([uu.ravel(), vv.ravel()], axis=1))
+    obs = plane.to_obs(np.stack([uu.ravel(), vv.ravel()], axis=1))
     m = pf.model
     S = m["support_states"].numpy()
     k = min(len(S), int(pf.metadata.get("candidates", DEFAULTS.candidates)))
@@ -244,7 +244,7 @@ def phase_maps(pf: PolicyFile, task: Task, size: int = 64, seed: int = 0) -> Pha
     value = project(eps, idx, m["q"]).numpy().reshape(size, size)
     dist = project(eps, idx, m["mu"]).numpy().reshape(size, size)
     return PhaseMaps(
-        labels=(lu, lv), u=u, v=v, value=value, distribution=dist, demo_points=task.obs_to_phase(S)
+        labels=(lu, lv), u=u, v=v, value=value, distribution=dist, demo_points=plane.from_obs(S)
     )
 
 
@@ -344,8 +344,8 @@ def build_eval_data(
         if rollouts
         else []
     )
-    plane = task.phase_plane()
-    paths = [task.obs_to_phase(e.observations) for e in eps] if plane is not None else []
+    plane = task.phase_plane
+    paths = [plane.from_obs(e.observations) for e in eps] if plane is not None else []
     summary = model_preview(pf)
     if eps:
         gamma = float(pf.metadata["gamma"])

@@ -9,12 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from nopg_cli.demos import from_episodes
 from nopg_cli.evaluate import build_eval_data, phase_maps, policy_actions, rollout
 from nopg_cli.fit import FitConfig, run_fit
 from nopg_cli.policy import load_policy, save_policy
-from nopg_cli.record.headless import record_script
-from nopg_cli.record.session import Session
+from nopg_cli.record.headless import in_memory
 from nopg_cli.tasks import get_task
 
 
@@ -22,11 +20,7 @@ from nopg_cli.tasks import get_task
 def mc_policy(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("mc")
     task = get_task("mountaincar")
-    s = Session(
-        task, tmp / "mc.npz", force=True, source="script", action_noise_std=0.25, seed=0, fps=30.0
-    )
-    record_script(s, 1, 0.25, np.random.default_rng(0))
-    demos = from_episodes(s.episodes, s.metadata)
+    demos = in_memory(task, "script", 0, 0.25, episodes=1)
     pf, _ = run_fit(demos, task, FitConfig(iterations=5, candidates=600), progress=False)
     path = save_policy(tmp / "mc.pt", pf)
     return path, load_policy(path), task

@@ -12,29 +12,18 @@ import numpy as np
 import pytest
 import torch
 
-from nopg_cli.demos import from_episodes, load_demos, save_demos
+from nopg_cli.demos import load_demos, save_demos
 from nopg_cli.errors import NopgError
 from nopg_cli.evaluate import policy_actions, rollout
 from nopg_cli.fit import FitConfig, run_fit
 from nopg_cli.policy import FORMAT_VERSION, load_policy, save_policy
-from nopg_cli.record.headless import record_grid
-from nopg_cli.record.session import Session
+from nopg_cli.record.headless import in_memory
 from nopg_cli.tasks import get_task
 
 
 def grid_demos(tmp_path, shape=(10, 10, 2)):
     task = get_task("pendulum")
-    s = Session(
-        task,
-        tmp_path / "grid.npz",
-        force=True,
-        source="grid",
-        action_noise_std=0.0,
-        seed=0,
-        fps=30.0,
-    )
-    record_grid(s, shape, 0.0, np.random.default_rng(0))
-    return from_episodes(s.episodes, s.metadata), task
+    return in_memory(task, "grid", 0, 0.0, shape=shape), task
 
 
 def quick_fit(tmp_path, variant="d", iterations=15, seed=0):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
@@ -53,7 +54,7 @@ class Script:
 def recorder(tmp_path, plan, *, episodes=1, horizon=None, noise=0.0, seed=0):
     task = get_task("mountaincar")
     if horizon is not None:
-        task.horizon = horizon  # short episodes, so the env ends them quickly
+        task = dataclasses.replace(task, horizon=horizon)  # short episodes: the env ends them
     out = tmp_path / "kb.npz"
     session = Session(
         task, out, force=False, source="keyboard", action_noise_std=noise, seed=seed, fps=0.0
@@ -193,7 +194,7 @@ def test_episode_is_on_disk_before_the_end_screen_decides(tmp_path):
 
 def test_task_without_keymap_is_refused(tmp_path):
     task = get_task("mountaincar")
-    task.keymap = None
+    task = dataclasses.replace(task, keymap=None)
     session = Session(
         task,
         tmp_path / "x.npz",

@@ -15,13 +15,11 @@ import pytest
 import torch
 
 import nopg_cli.tasks.lqr as lqr_task
-from nopg_cli.demos import from_episodes
 from nopg_cli.envs.lqr import lqr_return_torch
 from nopg_cli.fit import FitConfig, prepare
 from nopg_cli.nopg.objective import evaluate
 from nopg_cli.nopg.variants import VARIANTS
-from nopg_cli.record.headless import record_script
-from nopg_cli.record.session import Session
+from nopg_cli.record.headless import in_memory
 from nopg_cli.tasks import get_task
 
 K_BEHAVIOUR = lqr_task.K_INIT  # the scripted source's mean gain
@@ -29,17 +27,7 @@ K_BEHAVIOUR = lqr_task.K_INIT  # the scripted source's mean gain
 
 def lqr_demos(tmp_path, seed):
     task = get_task("lqr")
-    s = Session(
-        task,
-        tmp_path / f"lqr{seed}.npz",
-        force=True,
-        source="script",
-        action_noise_std=0.0,
-        seed=seed,
-        fps=1.0,
-    )
-    record_script(s, 100, 0.0, np.random.default_rng(seed))
-    return from_episodes(s.episodes, s.metadata), task
+    return in_memory(task, "script", seed, 0.0, episodes=100), task
 
 
 @pytest.mark.slow  # three 3 000-transition fits and their gradients (about 100 s)

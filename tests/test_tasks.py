@@ -5,16 +5,19 @@ of the declared width from both resets, μ₀ draws of the right shape, a phase 
 back to itself, a random source whose actions lie in the bounds, a scripted source (where
 there is one) whose states stay bounded, and record (random source) → fit (2 updates) →
 eval → export end to end through the CLI. A new task is a module in ``nopg_cli/tasks/`` with
-an ``@register("name")`` class: the package imports it and every test here picks it up.
+an ``@register("name")`` frozen dataclass: the package imports it and every test here picks it up.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 
 from nopg_cli.errors import NopgError
 from nopg_cli.tasks import TASKS, get_task
+from nopg_cli.tasks.base import Gridded, Scripted, SetsState, require
 
 NAMES = [*TASKS, "Pendulum-v1", "MountainCarContinuous-v0"]
 
@@ -37,11 +40,14 @@ def test_a_new_task_module_registers_itself(tmp_path, monkeypatch):
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
     (pkg / "hold.py").write_text(
+        "from dataclasses import dataclass\n\n"
         "from nopg_cli.tasks.base import Task, register\n\n\n"
         '@register("pendulum-hold")\n'
+        "@dataclass(frozen=True)\n"
         "class HoldTask(Task):\n"
-        "    def __init__(self):\n"
-        '        super().__init__(name="pendulum-hold", env_id="Pendulum-v1", horizon=200)\n'
+        '    name: str = "pendulum-hold"\n'
+        '    env_id: str = "Pendulum-v1"\n'
+        "    horizon: int = 200\n"
     )
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setattr(base, "REGISTRY", dict(base.REGISTRY))  # leave the real one alone
@@ -83,18 +89,37 @@ def test_resets_and_mu0(task):
     np.testing.assert_array_equal(mu0, again)  # seeded
 
 
+def test_tasks_are_frozen(task):
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        task.horizon = 1
+    assert dataclasses.replace(task, horizon=7).horizon == 7 and task.horizon != 7
+
+
 def test_phase_plane_round_trip(task):
-    plane = task.phase_plane()
+    plane = task.phase_plane
     if plane is None:
-        with pytest.raises(NopgError):
-            task.phase_to_obs(np.zeros((1, 2)))
         return
     (_, u_lo, u_hi), (_, v_lo, v_hi) = plane.axes
+    assert u_lo < u_hi and v_lo < v_hi
     rng = np.random.default_rng(2)
     uv = np.column_stack([rng.uniform(u_lo, u_hi, 20), rng.uniform(v_lo, v_hi, 20)])
-    obs = task.phase_to_obs(uv)
+    obs = plane.to_obs(uv)
     assert obs.shape == (20, task.spaces()[0].shape[0])
-    np.testing.assert_allclose(task.obs_to_phase(obs), uv, atol=1e-9)
+    np.testing.assert_allclose(plane.from_obs(obs), uv, atol=1e-9)
+
+
+def test_capabilities_are_what_the_task_defines(task):
+    """A capability is a method the task defines, nothing else: ``require`` hands the task
+    back where it has one and names what is missing where it has not."""
+    for capability, method in ((Scripted, "scripted_policy"), (SetsState, "set_state")):
+        if hasattr(task, method):
+            assert require(task, capability) is task
+        else:
+            with pytest.raises(NopgError, match=f"task {task.name!r} "):
+                require(task, capability)
+    if isinstance(task, Gridded):
+        states, actions = task.grid_points((2, 2, 2))
+        assert len(states) == len(actions) == 8
 
 
 def test_random_actions_lie_in_the_bounds(task):
@@ -115,9 +140,7 @@ def test_scripted_source_stays_bounded(task):
     task's state bounds and 100× the start (the lqr task's old default gain diverged to
     |x| ≈ 790 from x₀ = (1, 1))."""
     rng = np.random.default_rng(4)
-    try:
-        task.scripted_policy(rng)
-    except NopgError:
+    if not isinstance(task, Scripted):
         return  # no scripted source: the CLI says so (test_record)
     low, high = task.action_bounds()
     s_low, s_high = task.state_bounds()

@@ -3,21 +3,28 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
+from contextlib import closing
+from typing import Any
 
 import numpy as np
 
-from nopg_cli.demos import EpisodeBuffer
-from nopg_cli.record.session import Session, noisy
+from nopg_cli.demos import Demos, EpisodeBuffer, from_episodes
+from nopg_cli.record.session import Session, noisy, session_metadata
+from nopg_cli.tasks import Task
+from nopg_cli.tasks.base import Gridded, Scripted, require
 
 
-def record_script(session: Session, episodes: int, noise: float, rng: np.random.Generator):
+def script_episodes(
+    task: Task, episodes: int, noise: float, rng: np.random.Generator
+) -> Generator[EpisodeBuffer, None, None]:
     """``episodes`` full episodes of the task's scripted demonstrator, with action noise."""
-    task = session.task
+    scripted = require(task, Scripted)
     low, high = task.action_bounds()
     env = task.make_env()
     try:
         for _ in range(episodes):
-            policy = task.scripted_policy(rng)
+            policy = scripted.scripted_policy(rng)
             obs = task.reset(env, rng)
             ep = EpisodeBuffer()
             while True:
@@ -28,17 +35,18 @@ def record_script(session: Session, episodes: int, noise: float, rng: np.random.
                 obs = nxt
                 if term or trunc:
                     break
-            session.keep(ep)
+            yield ep
     finally:
-        session.flush()  # also on Ctrl+C: every finished episode is kept
         env.close()
 
 
-def record_random(session: Session, samples: int, noise: float, rng: np.random.Generator):
+def random_episodes(
+    task: Task, samples: int, noise: float, rng: np.random.Generator
+) -> Generator[EpisodeBuffer, None, None]:
     """``samples`` transitions of the task's random behaviour policy, in episodes that end
     when the env ends them or every ``task.random_reset_every`` steps."""
-    task = session.task
     low, high = task.action_bounds()
+    every = task.random_reset_every
     env = task.make_env()
     try:
         ep = EpisodeBuffer()
@@ -47,38 +55,81 @@ def record_random(session: Session, samples: int, noise: float, rng: np.random.G
             action = noisy(task.random_action(rng, obs), noise, rng, low, high)
             nxt, reward, term, trunc, _ = env.step(action.astype(env.action_space.dtype))
             nxt = np.asarray(nxt, dtype=np.float64)
-            every = task.random_reset_every
             trunc = bool(trunc) or (every is not None and len(ep) + 1 >= every)
             ep.add(obs, action, float(reward), nxt, term, trunc)
             obs = nxt
             if term or trunc:
-                session.keep(ep)
+                yield ep
                 ep = EpisodeBuffer()
                 obs = task.random_reset(env, rng)
-        session.keep(ep)  # the last, cut episode (closed as truncated)
+        if len(ep):
+            yield ep  # the last, cut episode (closed as truncated)
     finally:
-        session.flush()
         env.close()
 
 
-def record_grid(session: Session, shape: tuple[int, ...], noise: float, rng: np.random.Generator):
-    """One transition from each point of the task's state × action grid."""
-    task = session.task
-    states, actions = task.grid_points(shape)
+def grid_episodes(
+    task: Task, shape: tuple[int, ...], noise: float, rng: np.random.Generator
+) -> Generator[EpisodeBuffer, None, None]:
+    """One one-step episode from each point of the task's state × action grid."""
+    gridded = require(task, Gridded)
+    states, actions = gridded.grid_points(shape)
     low, high = task.action_bounds()
     env = task.make_env()
     try:
         for state, action in zip(states, actions, strict=True):
             task.reset(env, rng)
-            obs = task.set_state(env, state)
+            obs = gridded.set_state(env, state)
             a = noisy(action, noise, rng, low, high)
             nxt, reward, term, _, _ = env.step(a.astype(env.action_space.dtype))
             ep = EpisodeBuffer()
             ep.add(obs, a, float(reward), np.asarray(nxt, dtype=np.float64), term, not term)
-            session.keep(ep, save=False)  # one file write at the end, not one per point
+            yield ep
     finally:
-        session.flush()  # also on Ctrl+C: every recorded point is kept
         env.close()
+
+
+def source_episodes(
+    task: Task,
+    source: str,
+    noise: float,
+    rng: np.random.Generator,
+    *,
+    episodes: int = 0,
+    samples: int = 0,
+    shape: tuple[int, ...] | None = None,
+) -> Generator[EpisodeBuffer, None, None]:
+    """The episodes of headless ``source`` (script: ``episodes``, random: ``samples``,
+    grid: ``shape``), made lazily: the recorder saves each as it ends."""
+    if source == "script":
+        return script_episodes(task, episodes, noise, rng)
+    if source == "random":
+        return random_episodes(task, samples, noise, rng)
+    if source == "grid":
+        assert shape is not None
+        return grid_episodes(task, shape, noise, rng)
+    raise ValueError(f"unknown source {source!r}")
+
+
+def record(
+    session: Session, episodes: Generator[EpisodeBuffer, None, None], *, save_each: bool = True
+) -> None:
+    """Keep every episode in ``session`` as it ends (saved as ``Session.keep`` decides; with
+    ``save_each=False`` only at the end, as the grid's one-step episodes want)."""
+    with closing(episodes):  # the env closes even when Ctrl+C lands between episodes
+        try:
+            for ep in episodes:
+                session.keep(ep, save=save_each)
+        finally:
+            session.flush()  # also on Ctrl+C: every finished episode is kept
+
+
+def in_memory(task: Task, source: str, seed: int, noise: float = 0.0, **how: Any) -> Demos:
+    """Demos from a headless source with no file, as ``nopg record`` with ``--seed seed``
+    would write them; ``how`` as in ``source_episodes``."""
+    rng = np.random.default_rng(seed)
+    meta = session_metadata(task, source=source, action_noise_std=noise, seed=seed, fps=0.0)
+    return from_episodes(list(source_episodes(task, source, noise, rng, **how)), meta)
 
 
 # One env step and one stored transition per cell: beyond this a grid would run for days.

@@ -28,6 +28,17 @@ def noisy(action: np.ndarray, std: float, rng: np.random.Generator, low, high) -
     return np.clip(a, low, high)
 
 
+def session_metadata(task: Task, **meta: Any) -> dict[str, Any]:
+    """A recording's metadata: the task's own, plus ``meta`` (source, noise, seed, fps)."""
+    return make_metadata(
+        task=task.name,
+        env_id=task.env_id,
+        env_kwargs=task.metadata_kwargs,
+        state_labels=list(task.state_labels),
+        **meta,
+    )
+
+
 class Session:
     """Collects episodes of one task and keeps ``out`` on disk up to date with them.
 
@@ -45,13 +56,7 @@ class Session:
             if self.out.suffix != ".npz":
                 raise NopgError("output must end in .npz", self.out)
             check_writable(self.out)
-        self.metadata = make_metadata(
-            task=task.name,
-            env_id=task.env_id,
-            env_kwargs=task.metadata_kwargs,
-            state_labels=list(task.state_labels),
-            **meta,
-        )
+        self.metadata = session_metadata(task, **meta)
         self.episodes: list[EpisodeBuffer] = []
         self.saved = 0  # episodes in the file on disk
         self._next_save = 0.0  # monotonic time before which an automatic save waits

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, TypeVar
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -54,16 +54,32 @@ class KeyMap:
         return a
 
 
+def _plane_as_obs(uv: np.ndarray) -> np.ndarray:
+    return np.asarray(uv, dtype=np.float64)
+
+
+def _leading_two(obs: np.ndarray) -> np.ndarray:
+    return np.asarray(obs, dtype=np.float64)[:, :2]
+
+
 @dataclass(frozen=True)
 class PhasePlane:
-    """A 2-D slice of the state space for maps and trajectories: (label, low, high) per axis."""
+    """A 2-D slice of the state space for maps and trajectories: (label, low, high) per axis,
+    and the maps between its points and observations (by default the observation's first two
+    coordinates are the plane)."""
 
     axes: tuple[tuple[str, float, float], tuple[str, float, float]]
+    # (m, 2) plane points → (m, dS) observations, other dimensions at a nominal value.
+    to_obs: Callable[[np.ndarray], np.ndarray] = _plane_as_obs
+    # (m, dS) observations → (m, 2) plane points.
+    from_obs: Callable[[np.ndarray], np.ndarray] = _leading_two
 
 
-@dataclass
+@dataclass(frozen=True)
 class Task:
-    """A named task. Subclasses override the hooks that differ from a plain gymnasium env."""
+    """A named task, declared as a frozen dataclass: subclasses give their fields new defaults
+    and override the hooks that differ from a plain gymnasium env. Optional capabilities (a
+    scripted demonstrator, setting the env's state, a grid source) are the protocols below."""
 
     name: str
     env_id: str
@@ -72,12 +88,19 @@ class Task:
     gamma: float = 0.99
     noise_std: float = 0.0
     eval_episodes: int = 10
-    description: str = ""
     state_labels: tuple[str, ...] = ()
     keymap: KeyMap | None = None
     # Whether an episode can end before its horizon (a fall, a goal): then an absorbing
     # state worth 0 is a possible outcome, which the pessimistic model's V_halt considers.
     can_end: bool = False
+    # The 2-D slice eval draws, or None.
+    phase_plane: PhasePlane | None = None
+    # An episode succeeds when its return reaches this, for tasks judged by their return
+    # (pendulum: −500 from the bottom, "satisfactory" in the thesis, §5.2); None: no such test.
+    success_return: float | None = None
+    # A random-data run restarts from ``random_reset`` after this many steps (None: only when
+    # the env ends the episode).
+    random_reset_every: int | None = None
 
     # -- the environment ------------------------------------------------------------------
     def make_env(self, render_mode: str | None = None, horizon: int | None = None) -> gym.Env:
@@ -105,7 +128,7 @@ class Task:
             finally:
                 env.close()
             assert isinstance(obs, gym.spaces.Box) and isinstance(act, gym.spaces.Box)
-            cached = self.__dict__["_spaces"] = (obs, act)
+            cached = self.__dict__["_spaces"] = (obs, act)  # a cache, not a field: frozen holds
         return cached
 
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -142,10 +165,6 @@ class Task:
         (or judges the return instead: ``success_return``)."""
         return None
 
-    # An episode succeeds when its return reaches this, for tasks judged by their return
-    # (pendulum: −500 from the bottom, "satisfactory" in the thesis, §5.2); None: no such test.
-    success_return: ClassVar[float | None] = None
-
     def episode_success(
         self, terminated: bool, truncated: bool, length: int, ret: float
     ) -> bool | None:
@@ -155,23 +174,7 @@ class Task:
             return bool(ret >= self.success_return)
         return ok
 
-    def phase_plane(self) -> PhasePlane | None:
-        """The 2-D slice eval draws, or None."""
-        return None
-
-    def phase_to_obs(self, uv: np.ndarray) -> np.ndarray:
-        """(m, 2) phase-plane points → (m, dS) observations (other dimensions at 0)."""
-        raise NopgError(f"task {self.name!r} has no phase plane")
-
-    def obs_to_phase(self, obs: np.ndarray) -> np.ndarray:
-        """(m, dS) observations → (m, 2) phase-plane points."""
-        raise NopgError(f"task {self.name!r} has no phase plane")
-
-    # -- headless sources -----------------------------------------------------------------
-    def scripted_policy(self, rng: np.random.Generator) -> Policy:
-        """A fresh scripted demonstrator for one episode."""
-        raise NopgError(f"task {self.name!r} has no scripted demonstrator; try --source random")
-
+    # -- the random source ----------------------------------------------------------------
     def random_action(self, rng: np.random.Generator, obs: np.ndarray) -> np.ndarray:
         """The random behaviour policy: uniform in the action bounds unless a task says."""
         low, high = self.action_bounds()
@@ -180,15 +183,46 @@ class Task:
     def random_reset(self, env: gym.Env, rng: np.random.Generator) -> np.ndarray:
         return self.reset(env, rng)
 
-    # A random-data run restarts from ``random_reset`` after this many steps (None: only when
-    # the env ends the episode).
-    # A ClassVar, not a dataclass field: a field's default would shadow a subclass' value.
-    random_reset_every: ClassVar[int | None] = None
 
-    def grid_points(self, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """Grid source: (m, d_state_internal) env states and (m, dA) actions to query."""
-        raise NopgError(f"task {self.name!r} has no grid source; try --source random")
+# -- optional capabilities: a task has one by defining its method ---------------------------
+@runtime_checkable
+class Scripted(Protocol):
+    """A scripted demonstrator (``--source script``)."""
+
+    def scripted_policy(self, rng: np.random.Generator) -> Policy:
+        """A fresh scripted demonstrator for one episode."""
+        ...
+
+
+@runtime_checkable
+class SetsState(Protocol):
+    """An env whose internal state can be set (grid sources, chosen start states)."""
 
     def set_state(self, env: gym.Env, state: np.ndarray) -> np.ndarray:
         """Put the env into internal state ``state``; returns the observation there."""
-        raise NopgError(f"task {self.name!r} cannot set its state")
+        ...
+
+
+@runtime_checkable
+class Gridded(SetsState, Protocol):
+    """A uniform state × action grid (``--source grid``)."""
+
+    def grid_points(self, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """(m, d_state_internal) env states and (m, dA) actions to query."""
+        ...
+
+
+CapT = TypeVar("CapT", Scripted, SetsState, Gridded)
+
+_LACKS = {
+    Scripted: "has no scripted demonstrator; try --source random",
+    SetsState: "cannot set its state",
+    Gridded: "has no grid source; try --source random",
+}
+
+
+def require(task: Task, capability: type[CapT]) -> CapT:
+    """``task`` as a ``capability``, or a ``NopgError`` saying what it lacks."""
+    if not isinstance(task, capability):
+        raise NopgError(f"task {task.name!r} {_LACKS[capability]}")
+    return task

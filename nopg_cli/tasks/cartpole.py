@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import gymnasium as gym
 import numpy as np
 
@@ -11,25 +13,38 @@ from nopg_cli.tasks.base import KeyMap, PhasePlane, Policy, Task, register
 FALL_ANGLE = 0.25
 
 
+def _theta_plane_to_obs(uv: np.ndarray) -> np.ndarray:
+    uv = np.asarray(uv, dtype=np.float64)
+    return np.stack([uv[:, 0], np.zeros(len(uv)), uv[:, 1]], axis=1)
+
+
+def _obs_to_theta_plane(obs: np.ndarray) -> np.ndarray:
+    return np.asarray(obs, dtype=np.float64)[:, [0, 2]]
+
+
 @register("cartpole")
+@dataclass(frozen=True)
 class CartPoleTask(Task):
-    def __init__(self) -> None:
-        super().__init__(
-            name="cartpole",
-            env_id=CARTPOLE_ID,
-            horizon=10_000,
-            gamma=0.99,
-            noise_std=1.0,
-            eval_episodes=5,
-            description="continuous cart-pole stabilisation (voltage in [-24, 24] V), 1e4 steps",
-            can_end=True,
-            state_labels=("theta", "x_dot", "theta_dot"),
-            keymap=KeyMap(
-                bindings=(("left", (-6.0,)), ("right", (6.0,))),
-                idle=(0.0,),
-                help="<- / -> motor -6 V / +6 V, no key: 0 V",
-            ),
-        )
+    """Continuous cart-pole stabilisation (voltage in [−24, 24] V), 10⁴ steps."""
+
+    name: str = "cartpole"
+    env_id: str = CARTPOLE_ID
+    horizon: int = 10_000
+    gamma: float = 0.99
+    noise_std: float = 1.0
+    eval_episodes: int = 5
+    can_end: bool = True
+    state_labels: tuple[str, ...] = ("theta", "x_dot", "theta_dot")
+    keymap: KeyMap | None = KeyMap(
+        bindings=(("left", (-6.0,)), ("right", (6.0,))),
+        idle=(0.0,),
+        help="<- / -> motor -6 V / +6 V, no key: 0 V",
+    )
+    phase_plane: PhasePlane | None = PhasePlane(
+        axes=(("theta", -FALL_ANGLE, FALL_ANGLE), ("theta_dot", -2.0, 2.0)),
+        to_obs=_theta_plane_to_obs,
+        from_obs=_obs_to_theta_plane,
+    )
 
     def set_state(self, env: gym.Env, state: np.ndarray) -> np.ndarray:
         obs = env.unwrapped.set_state(np.asarray(state, dtype=np.float64))  # type: ignore[attr-defined]
@@ -37,16 +52,6 @@ class CartPoleTask(Task):
 
     def success(self, terminated: bool, truncated: bool, length: int) -> bool | None:
         return not terminated
-
-    def phase_plane(self) -> PhasePlane:
-        return PhasePlane(axes=(("theta", -FALL_ANGLE, FALL_ANGLE), ("theta_dot", -2.0, 2.0)))
-
-    def phase_to_obs(self, uv: np.ndarray) -> np.ndarray:
-        uv = np.asarray(uv, dtype=np.float64)
-        return np.stack([uv[:, 0], np.zeros(len(uv)), uv[:, 1]], axis=1)
-
-    def obs_to_phase(self, obs: np.ndarray) -> np.ndarray:
-        return np.asarray(obs, dtype=np.float64)[:, [0, 2]]
 
     # Random behaviour data (thesis §5.3): from near upright, voltages uniform in [−5, 5].
     def random_action(self, rng: np.random.Generator, obs: np.ndarray) -> np.ndarray:

@@ -38,7 +38,6 @@ def gym_task(env_id: str) -> Task:
         horizon=int(horizon),
         gamma=0.99,
         noise_std=0.1 * float((act.high - act.low).max()),
-        description=f"gymnasium {env_id} with its own reward and horizon",
         state_labels=tuple(f"s{i}" for i in range(obs.shape[0])),
         keymap=keymap,
     )

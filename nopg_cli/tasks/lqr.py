@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import gymnasium as gym
 import numpy as np
 
@@ -16,41 +18,32 @@ X0 = np.array([1.0, 1.0])
 
 
 @register("lqr")
+@dataclass(frozen=True)
 class LQRTask(Task):
-    def __init__(self) -> None:
-        super().__init__(
-            name="lqr",
-            env_id=LQR_ID,
-            horizon=30,
-            gamma=0.9,
-            noise_std=0.0,
-            eval_episodes=1,
-            description="2-D LQR of appendix B, x0 = (1, 1), gamma = 0.9, 30 steps",
-            state_labels=("x1", "x2"),
-            keymap=KeyMap(
-                bindings=(
-                    ("left", (-1.0, 0.0)),
-                    ("right", (1.0, 0.0)),
-                    ("down", (0.0, -1.0)),
-                    ("up", (0.0, 1.0)),
-                ),
-                idle=(0.0, 0.0),
-                help="<- / -> u1 = -1 / +1, down / up u2 = -1 / +1",
-            ),
-        )
+    """2-D LQR of appendix B, x₀ = (1, 1), γ = 0.9, 30 steps."""
+
+    name: str = "lqr"
+    env_id: str = LQR_ID
+    horizon: int = 30
+    gamma: float = 0.9
+    noise_std: float = 0.0
+    eval_episodes: int = 1
+    state_labels: tuple[str, ...] = ("x1", "x2")
+    keymap: KeyMap | None = KeyMap(
+        bindings=(
+            ("left", (-1.0, 0.0)),
+            ("right", (1.0, 0.0)),
+            ("down", (0.0, -1.0)),
+            ("up", (0.0, 1.0)),
+        ),
+        idle=(0.0, 0.0),
+        help="<- / -> u1 = -1 / +1, down / up u2 = -1 / +1",
+    )
+    phase_plane: PhasePlane | None = PhasePlane(axes=(("x1", -2.0, 2.0), ("x2", -2.0, 2.0)))
 
     def set_state(self, env: gym.Env, state: np.ndarray) -> np.ndarray:
         obs = env.unwrapped.set_state(np.asarray(state, dtype=np.float64))  # type: ignore[attr-defined]
         return np.asarray(obs, dtype=np.float64)
-
-    def phase_plane(self) -> PhasePlane:
-        return PhasePlane(axes=(("x1", -2.0, 2.0), ("x2", -2.0, 2.0)))
-
-    def phase_to_obs(self, uv: np.ndarray) -> np.ndarray:
-        return np.asarray(uv, dtype=np.float64)
-
-    def obs_to_phase(self, obs: np.ndarray) -> np.ndarray:
-        return np.asarray(obs, dtype=np.float64)[:, :2]
 
     def scripted_policy(self, rng: np.random.Generator) -> Policy:
         """Appendix B's behaviour: per trajectory K = K_init + ε·𝟙𝟙ᵀ with ε ~ N(0, 1)."""

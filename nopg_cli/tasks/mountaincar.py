@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -20,24 +21,24 @@ class StepPenalty(gym.RewardWrapper):
 
 
 @register("mountaincar")
+@dataclass(frozen=True)
 class MountainCarTask(Task):
-    def __init__(self) -> None:
-        super().__init__(
-            name="mountaincar",
-            env_id="MountainCarContinuous-v0",
-            horizon=500,
-            gamma=0.99,
-            noise_std=0.25,
-            eval_episodes=20,
-            description="MountainCarContinuous-v0, reward -1/step, ends at the flag, 500 steps",
-            can_end=True,
-            state_labels=("x", "x_dot"),
-            keymap=KeyMap(
-                bindings=(("left", (-1.0,)), ("right", (1.0,))),
-                idle=(0.0,),
-                help="<- / -> push left / right, no key: coast",
-            ),
-        )
+    """MountainCarContinuous-v0, reward −1 per step, ends at the flag, 500 steps."""
+
+    name: str = "mountaincar"
+    env_id: str = "MountainCarContinuous-v0"
+    horizon: int = 500
+    gamma: float = 0.99
+    noise_std: float = 0.25
+    eval_episodes: int = 20
+    can_end: bool = True
+    state_labels: tuple[str, ...] = ("x", "x_dot")
+    keymap: KeyMap | None = KeyMap(
+        bindings=(("left", (-1.0,)), ("right", (1.0,))),
+        idle=(0.0,),
+        help="<- / -> push left / right, no key: coast",
+    )
+    phase_plane: PhasePlane | None = PhasePlane(axes=(("x", -1.2, 0.6), ("x_dot", -0.07, 0.07)))
 
     def make_env(self, render_mode: str | None = None, horizon: int | None = None) -> gym.Env:
         return StepPenalty(super().make_env(render_mode, horizon))
@@ -57,15 +58,6 @@ class MountainCarTask(Task):
 
     def success(self, terminated: bool, truncated: bool, length: int) -> bool | None:
         return bool(terminated)
-
-    def phase_plane(self) -> PhasePlane:
-        return PhasePlane(axes=(("x", -1.2, 0.6), ("x_dot", -0.07, 0.07)))
-
-    def phase_to_obs(self, uv: np.ndarray) -> np.ndarray:
-        return np.asarray(uv, dtype=np.float64)
-
-    def obs_to_phase(self, obs: np.ndarray) -> np.ndarray:
-        return np.asarray(obs, dtype=np.float64)[:, :2]
 
     def scripted_policy(self, rng: np.random.Generator) -> Policy:
         return TimidPumper(rng)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import gymnasium as gym
 import numpy as np
 
@@ -11,26 +13,42 @@ MAX_SPEED = 8.0
 MAX_TORQUE = 2.0
 
 
-@register("pendulum")
-class PendulumTask(Task):
-    def __init__(self) -> None:
-        super().__init__(
-            name="pendulum",
-            env_id="Pendulum-v1",
-            horizon=500,
-            gamma=0.97,
-            noise_std=0.5,
-            eval_episodes=1,
-            description="Pendulum-v1 swing-up, evaluated from the bottom for 500 steps",
-            state_labels=("cos_theta", "sin_theta", "theta_dot"),
-            keymap=KeyMap(
-                bindings=(("left", (-MAX_TORQUE,)), ("right", (MAX_TORQUE,))),
-                idle=(0.0,),
-                help="<- / -> torque -2 / +2, no key: 0",
-            ),
-        )
+def _angle_plane_to_obs(uv: np.ndarray) -> np.ndarray:
+    uv = np.asarray(uv, dtype=np.float64)
+    return np.stack([np.cos(uv[:, 0]), np.sin(uv[:, 0]), uv[:, 1]], axis=1)
 
-    success_return = -500.0
+
+def _obs_to_angle_plane(obs: np.ndarray) -> np.ndarray:
+    obs = np.asarray(obs, dtype=np.float64)
+    return np.stack([np.arctan2(obs[:, 1], obs[:, 0]), obs[:, 2]], axis=1)
+
+
+@register("pendulum")
+@dataclass(frozen=True)
+class PendulumTask(Task):
+    """Pendulum-v1 swing-up, evaluated from the bottom for 500 steps."""
+
+    name: str = "pendulum"
+    env_id: str = "Pendulum-v1"
+    horizon: int = 500
+    gamma: float = 0.97
+    noise_std: float = 0.5
+    eval_episodes: int = 1
+    state_labels: tuple[str, ...] = ("cos_theta", "sin_theta", "theta_dot")
+    keymap: KeyMap | None = KeyMap(
+        bindings=(("left", (-MAX_TORQUE,)), ("right", (MAX_TORQUE,))),
+        idle=(0.0,),
+        help="<- / -> torque -2 / +2, no key: 0",
+    )
+    phase_plane: PhasePlane | None = PhasePlane(
+        axes=(("theta", -np.pi, np.pi), ("theta_dot", -MAX_SPEED, MAX_SPEED)),
+        to_obs=_angle_plane_to_obs,
+        from_obs=_obs_to_angle_plane,
+    )
+    success_return: float | None = -500.0
+    # Random behaviour data (thesis §5.3): start upright at rest, torques from an even mixture
+    # of N(−2, 0.75²) and N(+2, 0.75²), clipped; restart every 500 steps.
+    random_reset_every: int | None = 500
 
     # The evaluation protocol starts at the bottom at rest (θ = π, θ̇ = 0), deterministic,
     # so one episode says all; μ₀ for fit is that single state too.
@@ -41,21 +59,6 @@ class PendulumTask(Task):
     def set_state(self, env: gym.Env, state: np.ndarray) -> np.ndarray:
         env.unwrapped.state = np.asarray(state, dtype=np.float64).copy()  # type: ignore[attr-defined]
         return np.asarray(env.unwrapped._get_obs(), dtype=np.float64)  # type: ignore[attr-defined]
-
-    def phase_plane(self) -> PhasePlane:
-        return PhasePlane(axes=(("theta", -np.pi, np.pi), ("theta_dot", -MAX_SPEED, MAX_SPEED)))
-
-    def phase_to_obs(self, uv: np.ndarray) -> np.ndarray:
-        uv = np.asarray(uv, dtype=np.float64)
-        return np.stack([np.cos(uv[:, 0]), np.sin(uv[:, 0]), uv[:, 1]], axis=1)
-
-    def obs_to_phase(self, obs: np.ndarray) -> np.ndarray:
-        obs = np.asarray(obs, dtype=np.float64)
-        return np.stack([np.arctan2(obs[:, 1], obs[:, 0]), obs[:, 2]], axis=1)
-
-    # Random behaviour data (thesis §5.3): start upright at rest, torques from an even mixture
-    # of N(−2, 0.75²) and N(+2, 0.75²), clipped; restart every 500 steps.
-    random_reset_every = 500
 
     def random_reset(self, env: gym.Env, rng: np.random.Generator) -> np.ndarray:
         env.reset(seed=int(rng.integers(2**31)))
