@@ -13,12 +13,12 @@ MAX_SPEED = 8.0
 MAX_TORQUE = 2.0
 
 
-def _angle_plane_to_obs(uv: np.ndarray) -> np.ndarray:
+def angle_plane_to_obs(uv: np.ndarray) -> np.ndarray:
     uv = np.asarray(uv, dtype=np.float64)
     return np.stack([np.cos(uv[:, 0]), np.sin(uv[:, 0]), uv[:, 1]], axis=1)
 
 
-def _obs_to_angle_plane(obs: np.ndarray) -> np.ndarray:
+def obs_to_angle_plane(obs: np.ndarray) -> np.ndarray:
     obs = np.asarray(obs, dtype=np.float64)
     return np.stack([np.arctan2(obs[:, 1], obs[:, 0]), obs[:, 2]], axis=1)
 
@@ -42,8 +42,8 @@ class PendulumTask(Task):
     )
     phase_plane: PhasePlane | None = PhasePlane(
         axes=(("theta", -np.pi, np.pi), ("theta_dot", -MAX_SPEED, MAX_SPEED)),
-        to_obs=_angle_plane_to_obs,
-        from_obs=_obs_to_angle_plane,
+        to_obs=angle_plane_to_obs,
+        from_obs=obs_to_angle_plane,
     )
     success_return: float | None = -500.0
     # Random behaviour data (thesis §5.3): start upright at rest, torques from an even mixture
