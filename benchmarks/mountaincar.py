@@ -86,8 +86,8 @@ def run_one(episodes: int, seed: int, iterations: int, eval_episodes: int) -> Ru
     bc = rollout(task, policy_actions(behaviour_cloning(demos, task, seed)), eval_episodes)
     stats = {
         "n": demos.n,
-        "k": pf.metadata["k"],
-        "model_steps": model_steps(float(pf.metadata["j_hat"]), float(pf.metadata["gamma"])),
+        "k": pf.metadata.k,
+        "model_steps": model_steps(float(pf.metadata.j_hat), float(pf.metadata.gamma)),
         "demo_steps": float(lengths.mean()),
         "demo_success": float(np.mean(demos.terminated[np.cumsum(lengths) - 1])),
         "steps": float(np.mean([e.length for e in evals])),

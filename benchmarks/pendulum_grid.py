@@ -49,7 +49,7 @@ def run_one(shape: tuple[int, ...], variant: str, seed: int, iterations: int | N
         if iterations is not None:
             cfg = replace(cfg, iterations=iterations)
         pf, _ = run_fit(demos, task, cfg, progress=False)
-        net, k = pf.net, pf.metadata["k"]
+        net, k = pf.net, pf.metadata.k
     fit_s = time.perf_counter() - t0
     (episode,) = rollout(task, policy_actions(net), 1)
     return episode.ret, fit_s, k

@@ -180,8 +180,8 @@ def run_cell(task: Task, method: str, n: int, seed: int, iterations: int | None)
         if iterations is not None:
             cfg = replace(cfg, iterations=iterations)
         pf, state = run_fit(demos, task, cfg, progress=False)
-        net, k, stop = pf.net, int(pf.metadata["k"]), state.stop_reason
-        j_hat = float(pf.metadata["j_hat"])
+        net, k, stop = pf.net, int(pf.metadata.k), state.stop_reason
+        j_hat = float(pf.metadata.j_hat)
     fit_s = time.perf_counter() - t0
     out = evaluate(task, net)
     return Cell(

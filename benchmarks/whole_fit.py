@@ -7,7 +7,7 @@ gymnasium), preparation (bandwidth CV,
 neighbours, widening, support model), start (the initial policy: behaviour clone against a
 random start, and k*), updates, after (final evaluation and the trust checks, which fit two
 more models) and other (interpreter start, loading the data, saving the policy). The phases
-come from the policy file's ``metadata["timing"]``; import is timed inside the child.
+come from the policy file's ``metadata.timing``; import is timed inside the child.
 
     python -m benchmarks.whole_fit [--quick] [--variant d|s] [--out FILE]
 """
@@ -72,9 +72,9 @@ def fit_cold(data: Path, policy: Path, variant: str, iterations: int) -> dict:
     from nopg_cli.policy import load_policy
 
     meta = load_policy(policy).metadata
-    timing = meta["timing"]
+    timing = meta.timing
     known = child["import_s"] + sum(timing.values())
-    return {"wall_s": wall, **child, **timing, "other_s": wall - known, "n": meta["n"]}
+    return {"wall_s": wall, **child, **timing, "other_s": wall - known, "n": meta.n}
 
 
 def main(argv: list[str] | None = None) -> None:

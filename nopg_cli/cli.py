@@ -410,7 +410,7 @@ def evaluate_cmd(
     from nopg_cli.tasks import get_task
 
     pf = load_policy(policy)
-    task = get_task(pf.metadata["task"])
+    task = get_task(pf.metadata.task)
     pngs = ("value_map.png", "state_distribution.png", "phase_trajectories.png")
     outputs = [] if rrd is None else [rrd]
     outputs += [] if png_dir is None else [png_dir / name for name in pngs]
@@ -606,14 +606,20 @@ def fit(
         sys.exit(130)
     save_fitted(out, pf, overwrite=force)
     m = pf.metadata
+    sp = m.support
+    assert sp is not None and m.j_hat is not None  # fit writes both
     click.echo(
-        f"wrote {out}: NOPG-{variant.upper()} on {m['n']} transitions, "
-        f"J_hat {m['j_hat']:.4g}, k {m['k']}, h_s {_fmt(m['h_s'])}, "
-        f"h_a {_fmt(m['h_a'])} (widened x{_fmt(m['action_widening'])}), "
-        f"{100 * (1 - m['support']['off_data']):.0f}% of its predicted visits supported by "
-        f"the data (pessimism {m['support']['pessimism']:g})"
+        f"wrote {out}: NOPG-{variant.upper()} on {m.n} transitions, "
+        f"J_hat {m.j_hat:.4g}, k {m.k}, h_s {_fmt(m.h_s)}, "
+        f"h_a {_fmt(m.h_a)} (widened x{_fmt(m.action_widening)}), "
+        + (
+            f"{100 * (1 - sp.off_data):.0f}% of its predicted visits supported by the data"
+            if sp.off_data is not None
+            else "support of its predicted visits not measured"
+        )
+        + f" (pessimism {sp.pessimism:g})"
     )
-    for line in m["warnings"]:
+    for line in m.warnings:
         click.echo(f"warning: {', '.join(map(str, files))}: {line}", err=True)
     if state.stop_reason:
         click.echo(f"stopped early: {state.stop_reason}; saved the last good policy", err=True)

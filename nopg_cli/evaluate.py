@@ -16,6 +16,7 @@ from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import off_data_share
 from nopg_cli.nopg.support import Support, conditional, log_density, unsupported
 from nopg_cli.policy import PolicyFile, PolicyNet
+from nopg_cli.policy_metadata import PolicyMetadata
 from nopg_cli.tasks import Task
 
 # For policy files that predate a metadata key: the fit's own defaults, from one place.
@@ -225,7 +226,7 @@ def phase_maps(pf: PolicyFile, task: Task, size: int = 64, seed: int = 0) -> Pha
     obs = plane.to_obs(np.stack([uu.ravel(), vv.ravel()], axis=1))
     m = pf.model
     S = m["support_states"].numpy()
-    k = min(len(S), int(pf.metadata.get("candidates", DEFAULTS.candidates)))
+    k = min(len(S), pf.metadata.candidates or DEFAULTS.candidates)
     eps, idx = basis(
         obs,
         S,
@@ -237,7 +238,7 @@ def phase_maps(pf: PolicyFile, task: Task, size: int = 64, seed: int = 0) -> Pha
             pf.net,
             obs,
             seed,
-            int(pf.metadata.get("config", {}).get("mc_policy", DEFAULTS.mc_policy)),
+            int(pf.metadata.config.get("mc_policy", DEFAULTS.mc_policy)),
         ),
         k,
     )
@@ -253,21 +254,21 @@ def support_off_data(pf: PolicyFile, seed: int = 0) -> float | None:
     with the fit's support measure (None for files written before it existed)."""
     m, meta = pf.model, pf.metadata
     needs = ("mu0_states", "support_terminated", "support_next_states")
-    if "support" not in meta or any(k not in m for k in needs):
+    sp = meta.support
+    if sp is None or meta.gamma is None or any(k not in m for k in needs):
         return None
-    sp = meta["support"]
-    h = torch.as_tensor(sp["h"], dtype=torch.float64)
+    h = torch.as_tensor(sp.h, dtype=torch.float64)
     sup = Support(  # β = 0: the preview measures, it does not leak
         h=h,
-        log_tau=float(sp["log_tau"]),
-        width=float(sp["width"]),
+        log_tau=float(sp.log_tau),
+        width=float(sp.width),
         beta=0.0,
-        halt_value=float(sp["halt_value"]),
-        log_tau_start=float(sp.get("log_tau_start", 0.0)),
+        halt_value=float(sp.halt_value),
+        log_tau_start=float(sp.log_tau_start),
     )
     S, A = m["support_states"].numpy(), m["support_actions"].to(torch.float64)
-    h_s, k = m["h_s"].numpy(), min(len(S), int(meta.get("candidates", DEFAULTS.candidates)))
-    z = int(meta.get("config", {}).get("mc_policy", DEFAULTS.mc_policy))
+    h_s, k = m["h_s"].numpy(), min(len(S), meta.candidates or DEFAULTS.candidates)
+    z = int(meta.config.get("mc_policy", DEFAULTS.mc_policy))
 
     def u_at(states: np.ndarray, start: bool = False) -> torch.Tensor:
         nb = state_neighbours(S, states, h_s, k)
@@ -281,7 +282,7 @@ def support_off_data(pf: PolicyFile, seed: int = 0) -> float | None:
     mu = np.clip(m["mu"].numpy(), 0.0, None) * live
     u = u_at(m["support_next_states"].numpy()).numpy() * live
     u0 = float(u_at(m["mu0_states"].numpy(), start=True).mean())
-    return off_data_share(u0, mu, u, float(meta["gamma"]))
+    return off_data_share(u0, mu, u, float(meta.gamma))
 
 
 def model_preview(pf: PolicyFile) -> EvalSummary:
@@ -289,9 +290,7 @@ def model_preview(pf: PolicyFile) -> EvalSummary:
     decisions taken where the demonstrations do not support them (``support_off_data``;
     older files: the joint-density ``thin_mass`` with the fit's widened bandwidths)."""
     m = pf.model
-    out = EvalSummary(
-        j_hat=float(pf.metadata.get("j_hat", float("nan"))), gamma=float(pf.metadata["gamma"])
-    )
+    out = EvalSummary(j_hat=_j_hat(pf.metadata), gamma=float(pf.metadata.gamma or float("nan")))
     off = support_off_data(pf)
     if off is not None:
         out.thin_mass = off
@@ -309,15 +308,18 @@ def model_preview(pf: PolicyFile) -> EvalSummary:
 OVERRATE_TOLERANCE = 0.15  # of the span between the worst and the best return the data allow
 
 
-def overrated_by(meta: dict, disc_mean: float, disc_half: float) -> float | None:
+def _j_hat(meta: PolicyMetadata) -> float:
+    return float("nan") if meta.j_hat is None else float(meta.j_hat)
+
+
+def overrated_by(meta: PolicyMetadata, disc_mean: float, disc_half: float) -> float | None:
     """How far the model's Ĵ lies above the rollouts' discounted return beyond its 95%
     interval and a tolerance of ``OVERRATE_TOLERANCE`` × |best − worst| (the returns the
     data allow, stored by ``fit``), or None when it does not (or the file cannot tell)."""
-    sp = meta.get("support") or {}
-    j_hat = float(meta.get("j_hat", float("nan")))
-    if "top_value" not in sp or not math.isfinite(j_hat):
+    sp, j_hat = meta.support, _j_hat(meta)
+    if sp is None or sp.top_value is None or not math.isfinite(j_hat):
         return None
-    tol = OVERRATE_TOLERANCE * abs(float(sp["top_value"]) - float(sp["halt_value"]))
+    tol = OVERRATE_TOLERANCE * abs(float(sp.top_value) - float(sp.halt_value))
     half = disc_half if math.isfinite(disc_half) else 0.0  # one episode: its own return
     gap = j_hat - (disc_mean + half)
     return gap if gap > tol else None
@@ -348,7 +350,7 @@ def build_eval_data(
     paths = [plane.from_obs(e.observations) for e in eps] if plane is not None else []
     summary = model_preview(pf)
     if eps:
-        gamma = float(pf.metadata["gamma"])
+        gamma = float(pf.metadata.gamma or float("nan"))
         returns = np.array([e.ret for e in eps])
         mean, half = mean_ci95(returns)
         flags = [e.success for e in eps if e.success is not None]
@@ -373,6 +375,6 @@ def build_eval_data(
         episodes=eps,
         phase_paths=paths,
         maps=phase_maps(pf, task, map_size, seed),
-        history=list(pf.metadata.get("history", [])),
+        history=list(pf.metadata.history),
         summary=summary,
     )

@@ -148,29 +148,29 @@ def export_metadata(pf: PolicyFile, policy_path: Path, fmt: str) -> dict[str, An
     from nopg_cli.tasks import get_task
 
     m = pf.metadata
-    obs_low, obs_high = get_task(m["task"]).state_bounds()
+    obs_low, obs_high = get_task(m.task).state_bounds()
     return {
         "export_format_version": EXPORT_FORMAT_VERSION,
         "format": fmt,
-        "task": m["task"],
-        "env_id": m.get("env_id"),
-        "variant": m["variant"],
-        "action": "mean" if m["variant"] == "s" else "deterministic",
-        "obs_dim": int(m["obs_dim"]),
-        "act_dim": int(m["act_dim"]),
+        "task": m.task,
+        "env_id": m.env_id,
+        "variant": m.variant,
+        "action": "mean" if m.variant == "s" else "deterministic",
+        "obs_dim": m.obs_dim,
+        "act_dim": m.act_dim,
         "obs_low": obs_low.tolist(),
         "obs_high": obs_high.tolist(),
-        "state_labels": list(m.get("state_labels", [])),
-        "action_low": list(m["action_low"]),
-        "action_high": list(m["action_high"]),
+        "state_labels": list(m.state_labels),
+        "action_low": list(m.action_low),
+        "action_high": list(m.action_high),
         "input_name": INPUT_NAME,
         "output_name": OUTPUT_NAME,
         "input_dtype": "float32 or float64" if fmt == "torchscript" else "float64",
         "output_dtype": "float64",
         "source_policy": policy_path.name,
         "source_policy_sha256": file_sha256(policy_path),
-        "data_fingerprint": m.get("data_fingerprint"),
-        "policy_package_version": m.get("package_version"),
+        "data_fingerprint": m.data_fingerprint,
+        "policy_package_version": m.package_version,
         "package_version": __version__,
         "torch_version": torch.__version__,
     }

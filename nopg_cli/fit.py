@@ -34,6 +34,7 @@ from nopg_cli.nopg.support import (
 from nopg_cli.nopg.variants import variant
 from nopg_cli.optim import Adam
 from nopg_cli.policy import PolicyFile, PolicyNet, clone_actions, make_policy
+from nopg_cli.policy_metadata import PolicyMetadata, SupportRecord
 from nopg_cli.tasks import Task
 
 DTYPE = torch.float64
@@ -713,21 +714,22 @@ def run_fit(
     bounds = info.pop("truncation_bound")
     bounds["final"] = up.bound()
     net.to("cpu")
-    meta = _metadata(demos, task, cfg, prep, k, state, final.j_hat, low, high)
-    meta["selection"] = info  # starts tried, and which fit's policy was kept, with Ĵs
-    meta["truncation_bound"] = bounds
-    meta["solver"] = {"method": cfg.solver, "updates_by": solves}
     # After Ctrl+C the user wants the policy now: the two extra models are skipped.
-    meta["support"], warnings = trust_checks(
+    support, warnings = trust_checks(
         demos, task, cfg, prep, net, k, final, sensitivity=state.stop_reason != "interrupted"
     )
+    meta = _metadata(demos, task, cfg, prep, k, state, final.j_hat, low, high)
+    meta.selection = info  # starts tried, and which fit's policy was kept, with Ĵs
+    meta.truncation_bound = bounds
+    meta.solver = {"method": cfg.solver, "updates_by": solves}
+    meta.support = support
+    meta.warnings += warnings
     # Wall seconds of each phase (not part of the result: a rerun differs only here).
-    meta["timing"] = {
+    meta.timing = {
         "prepare_s": t_prep - t0,
         **spent,  # over every restart
         "after_s": time.perf_counter() - t_opt,  # rival fit, final evaluation, trust checks
     }
-    meta["warnings"] += warnings
     snapshot = {
         "support_states": torch.as_tensor(demos.observations, dtype=DTYPE),
         "support_actions": torch.as_tensor(demos.actions, dtype=DTYPE),
@@ -756,7 +758,7 @@ def trust_checks(
     k: int,
     ev: Evaluation,
     sensitivity: bool = True,
-) -> tuple[dict[str, Any], list[str]]:
+) -> tuple[SupportRecord, list[str]]:
     """The fitted policy's support metadata and the warnings that say where its Ĵ cannot be
     trusted: visits off the data, Ĵ at the worst return, Ĵ resting on the state bandwidth
     (``bandwidth_sensitivity``, pessimistic fits only). ev: the policy's final evaluation."""
@@ -773,7 +775,7 @@ def trust_checks(
         )
     if sensitivity and prep.model.pessimistic and math.isfinite(ev.j_hat):
         alt = bandwidth_sensitivity(demos, task, cfg, prep, net, k)
-        meta["j_hat_state_bandwidth"] = alt
+        meta.j_hat_state_bandwidth = alt
         factor = min(alt, key=lambda f: alt[f])
         if ev.j_hat - alt[factor] > SENSITIVITY_WARNING * span:
             warnings.append(
@@ -821,47 +823,48 @@ def bandwidth_sensitivity(
     return out
 
 
-def support_metadata(sup: Support, off_data: float | None) -> dict[str, Any]:
+def support_metadata(sup: Support, off_data: float | None) -> SupportRecord:
     """The support measure's settings (``eval`` recomputes it) and the fit's off-data share."""
-    return {
-        "h": sup.h.tolist(),
-        "log_tau": sup.log_tau,
-        "log_tau_start": sup.log_tau_start,
-        "width": sup.width,
-        "pessimism": sup.beta,
-        "halt_value": sup.halt_value,
-        "top_value": sup.best_value,
-        "off_data": off_data,
-    }
+    return SupportRecord(
+        h=sup.h.tolist(),
+        log_tau=sup.log_tau,
+        log_tau_start=sup.log_tau_start,
+        width=sup.width,
+        pessimism=sup.beta,
+        halt_value=sup.halt_value,
+        top_value=sup.best_value,
+        off_data=off_data,
+    )
 
 
-def _metadata(demos, task, cfg, prep, k, state, j_hat, low, high) -> dict[str, Any]:
-    return {
-        "task": task.name,
-        "env_id": task.env_id,
-        "env_kwargs": task.metadata_kwargs,
-        "variant": cfg.variant,
-        "obs_dim": demos.state_dim,
-        "act_dim": demos.action_dim,
-        "action_low": low.tolist(),
-        "action_high": high.tolist(),
-        "state_labels": list(task.state_labels),
-        "gamma": prep.gamma,
-        "h_s": prep.h_s.tolist(),
-        "h_a": prep.h_a.tolist(),
-        "action_widening": prep.widening.tolist(),
-        "k": k,
-        "kernel_dtype": str(kernel_dtype(cfg.precision, demos.n)).removeprefix("torch."),
-        "candidates": prep.model.next_nb.k,
-        "n": demos.n,
-        "data_fingerprint": fingerprint(demos),
-        "data_files": list(demos.files),
-        "j_hat": j_hat,
-        "history": state.history,
-        "stop_reason": state.stop_reason,
-        "backtracks": state.backtracks,
-        "warnings": data_warnings(demos, prep.gamma, task),
-        "config": asdict(cfg),
-        "package_version": __version__,
-        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-    }
+def _metadata(demos, task, cfg, prep, k, state, j_hat, low, high) -> PolicyMetadata:
+    """The fit's own fields; ``run_fit`` adds the per-phase reports."""
+    return PolicyMetadata(
+        task=task.name,
+        env_id=task.env_id,
+        env_kwargs=task.metadata_kwargs,
+        variant=cfg.variant,
+        obs_dim=demos.state_dim,
+        act_dim=demos.action_dim,
+        action_low=low.tolist(),
+        action_high=high.tolist(),
+        state_labels=list(task.state_labels),
+        gamma=prep.gamma,
+        h_s=prep.h_s.tolist(),
+        h_a=prep.h_a.tolist(),
+        action_widening=prep.widening.tolist(),
+        k=k,
+        kernel_dtype=str(kernel_dtype(cfg.precision, demos.n)).removeprefix("torch."),
+        candidates=prep.model.next_nb.k,
+        n=demos.n,
+        data_fingerprint=fingerprint(demos),
+        data_files=list(demos.files),
+        j_hat=j_hat,
+        history=state.history,
+        stop_reason=state.stop_reason,
+        backtracks=state.backtracks,
+        warnings=data_warnings(demos, prep.gamma, task),
+        config=asdict(cfg),
+        package_version=__version__,
+        created_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    )

@@ -8,8 +8,8 @@ actions by itself.
 
 The policy file (``.pt``, format version 1) is a plain dict of tensors and one JSON string,
 written with ``torch.save`` and read with ``torch.load(weights_only=True)`` — no pickled
-code is ever executed. Keys: ``format_version``, ``metadata`` (JSON: task, variant, dims,
-bounds, bandwidths, k, γ, data fingerprint, history, config, package version),
+code is ever executed. Keys: ``format_version``, ``metadata`` (JSON of ``PolicyMetadata``:
+task, variant, dims, bounds, bandwidths, k, γ, data fingerprint, history, config, version),
 ``state_dict.*`` (network weights) and ``model.*`` (support states/actions, q, μ, h_s, h_a)
 so that ``eval`` can draw V̂(s) = ε(s)ᵀq and μ̂(s) = ε(s)ᵀμ without the demonstration files.
 """
@@ -35,10 +35,10 @@ from nopg_cli.demos import MAX_MAGNITUDE, MAX_REACH
 from nopg_cli.errors import NopgError
 from nopg_cli.files import atomic_target, refuse_existing
 from nopg_cli.optim import Adam
+from nopg_cli.policy_metadata import EVAL_FIELDS, PolicyMetadata
 
 FORMAT_VERSION = 1
 HIDDEN = 50
-REQUIRED_METADATA = ("task", "variant", "obs_dim", "act_dim", "action_low", "action_high", "gamma")
 REQUIRED_MODEL = ("support_states", "support_actions", "q", "mu", "h_s", "h_a")
 
 
@@ -144,13 +144,13 @@ class PolicyFile:
     """A loaded policy: the network, its metadata, and the NOPG model snapshot."""
 
     net: PolicyNet
-    metadata: dict[str, Any]
+    metadata: PolicyMetadata
     model: dict[str, Tensor]
 
 
 def non_finite(pf: PolicyFile) -> str | None:
     """The name of the first weight, model array or Ĵ of ``pf`` that holds NaN or Inf."""
-    j_hat = pf.metadata.get("j_hat")
+    j_hat = pf.metadata.j_hat
     if j_hat is not None and not (isinstance(j_hat, (int, float)) and math.isfinite(j_hat)):
         return "J_hat"
     tensors = {**{f"state_dict.{k}": v for k, v in pf.net.state_dict().items()}, **pf.model}
@@ -184,7 +184,7 @@ def _write_policy(path: Path, pf: PolicyFile) -> Path:
     """The atomic write itself (``save_policy`` and ``save_fitted`` check first)."""
     blob: dict[str, Any] = {
         "format_version": torch.tensor(FORMAT_VERSION),
-        "metadata": json.dumps(pf.metadata, sort_keys=True),
+        "metadata": json.dumps(pf.metadata.to_dict(), sort_keys=True),
     }
     blob.update({f"state_dict.{k}": v.detach().cpu() for k, v in pf.net.state_dict().items()})
     blob.update({f"model.{k}": torch.as_tensor(v).detach().cpu() for k, v in pf.model.items()})
@@ -258,29 +258,25 @@ def load_policy(path: str | Path, *, need_model: bool = True) -> PolicyFile:
             f"policy format version {version}, this nopg reads version {FORMAT_VERSION}", path
         )
     try:
-        meta = json.loads(blob["metadata"])
+        raw = json.loads(blob["metadata"])
         state = {k[len("state_dict.") :]: v for k, v in blob.items() if k.startswith("state_dict.")}
         model = {k[len("model.") :]: v for k, v in blob.items() if k.startswith("model.")}
         odd = [k for k, v in {**state, **model}.items() if not isinstance(v, torch.Tensor)]
-        if odd or not isinstance(meta, dict):
+        if odd or not isinstance(raw, dict):
             raise ValueError(f"{odd[0] if odd else 'metadata'} is not what a policy holds")
-        low = np.asarray(meta["action_low"], dtype=np.float64)
-        high = np.asarray(meta["action_high"], dtype=np.float64)
-        net = PolicyNet(
-            int(meta["obs_dim"]),
-            len(low),
-            low,
-            high,
-            np.zeros(int(meta["obs_dim"])),
-            np.ones(int(meta["obs_dim"])),
-            meta["variant"] == "s",
-        ).double()
-        net.load_state_dict(state)
         if need_model:
-            missing = [k for k in REQUIRED_METADATA if k not in meta]
+            missing = [k for k in EVAL_FIELDS if raw.get(k) is None]
             missing += [f"model.{k}" for k in REQUIRED_MODEL if k not in model]
             if missing:
                 raise NopgError(f"corrupt policy file (missing {', '.join(missing)})", path)
+        meta = PolicyMetadata.from_dict(raw)
+        low = np.asarray(meta.action_low, dtype=np.float64)
+        high = np.asarray(meta.action_high, dtype=np.float64)
+        obs_dim = meta.obs_dim
+        net = PolicyNet(
+            obs_dim, len(low), low, high, np.zeros(obs_dim), np.ones(obs_dim), meta.variant == "s"
+        ).double()
+        net.load_state_dict(state)
         pf = PolicyFile(net=net, metadata=meta, model=model)
         _check_consistent(pf, need_model)
     except (KeyError, TypeError, ValueError, RuntimeError, json.JSONDecodeError) as e:
@@ -302,66 +298,18 @@ def _is_demonstration_file(path: Path) -> bool:
         return False
 
 
-def _number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-def _numbers(x: Any) -> bool:
-    return isinstance(x, list) and all(_number(v) for v in x)
-
-
-def _count(x: Any, most: int | None = None) -> bool:
-    """An int (not a bool) ≥ 1, and ≤ ``most`` if given."""
-    ok = isinstance(x, int) and not isinstance(x, bool) and x >= 1
-    return ok and (most is None or x <= most)
-
-
-# The metadata that eval, export and the reports read, and what each must be: a hand-edited
-# (or fuzzed) file is refused at load, not deep inside an evaluation.
-METADATA_TYPES: dict[str, Any] = {
-    "task": lambda x: isinstance(x, str),
-    "obs_dim": _count,
-    "act_dim": _count,
-    "action_low": _numbers,
-    "action_high": _numbers,
-    "gamma": _number,
-    "j_hat": _number,
-    "candidates": _count,
-    "state_labels": lambda x: isinstance(x, list) and all(isinstance(v, str) for v in x),
-    "history": lambda x: (
-        isinstance(x, list)
-        and all(isinstance(e, dict) and all(_number(v) for v in e.values()) for e in x)
-    ),
-    "config": lambda x: (
-        isinstance(x, dict) and ("mc_policy" not in x or _count(x["mc_policy"], 1000))
-    ),
-    "support": lambda x: (
-        isinstance(x, dict)
-        and _numbers(x.get("h"))
-        and all(_number(x.get(k)) for k in ("log_tau", "width", "pessimism", "halt_value"))
-        and all(_number(x[k]) for k in ("log_tau_start", "top_value") if k in x)
-        and (x.get("off_data") is None or _number(x["off_data"]))
-    ),
-}
-
-
 def _check_consistent(pf: PolicyFile, need_model: bool) -> None:
     """``ValueError`` where a (hand-edited) file's metadata disagrees with its arrays.
 
     Long because it is a list of independent checks, one per field and array shape."""
-    meta, net = pf.metadata, pf.net
-    for key, ok in METADATA_TYPES.items():
-        if key in meta and not ok(meta[key]):
-            raise ValueError(f"metadata {key!r} is {str(meta[key])[:40]!r}")
-    obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
-    low = np.asarray(meta["action_low"], dtype=np.float64)
-    high = np.asarray(meta["action_high"], dtype=np.float64)
+    meta, net = pf.metadata, pf.net  # each field's type: PolicyMetadata.from_dict
+    obs_dim, act_dim = meta.obs_dim, meta.act_dim
+    low = np.asarray(meta.action_low, dtype=np.float64)
+    high = np.asarray(meta.action_high, dtype=np.float64)
     if low.shape != (act_dim,) or high.shape != (act_dim,):
         raise ValueError(f"action bounds of {low.size}/{high.size} values, act_dim {act_dim}")
     if not (np.isfinite(low).all() and np.isfinite(high).all() and (low < high).all()):
         raise ValueError("action bounds are not finite with low < high")
-    if meta["variant"] not in ("d", "s"):
-        raise ValueError(f"variant {meta['variant']!r}")
     if not bool((net.obs_scale > 0).all()):
         raise ValueError("an observation scale is not positive")
     if need_model:
@@ -397,6 +345,3 @@ def _check_consistent(pf: PolicyFile, need_model: bool) -> None:
                 raise ValueError(f"model.{h} is too small for the model's states and actions")
         if not (bool((m["h_s"] > 0).all()) and bool((m["h_a"] > 0).all())):
             raise ValueError("a bandwidth is not positive")
-        gamma = float(meta["gamma"])
-        if not 0.0 <= gamma < 1.0:
-            raise ValueError(f"gamma {gamma}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -37,7 +38,7 @@ def test_value_map_equals_direct_formula(mc_policy):
     _, pf, task = mc_policy
     m = pf.model
     S, A = m["support_states"].numpy(), m["support_actions"].numpy()
-    assert len(S) <= pf.metadata["candidates"]  # candidates cover every support point
+    assert len(S) <= pf.metadata.candidates  # candidates cover every support point
     h_s, h_a = m["h_s"].numpy(), m["h_a"].numpy()
     q, mu = m["q"].numpy(), m["mu"].numpy()
     maps = phase_maps(pf, task, size=5)
@@ -149,7 +150,7 @@ def test_preview_recomputes_the_fits_off_data_share(mc_policy):
     from nopg_cli.evaluate import support_off_data
 
     _, pf, _ = mc_policy
-    stored = pf.metadata["support"]["off_data"]
+    stored = pf.metadata.support.off_data
     assert stored is not None
     assert support_off_data(pf) == pytest.approx(stored, abs=1e-6)
 
@@ -178,9 +179,9 @@ def test_eval_warns_when_the_model_overrates_the_policy(mc_policy, tmp_path, cli
 
     _, pf, task = mc_policy
     data = build_eval_data(pf, task, episodes=3, seed=0)
-    meta = dict(pf.metadata)
-    top = meta["support"]["top_value"]
-    meta["j_hat"] = top if claimed == "top" else data.summary.discounted_mean
+    top = pf.metadata.support.top_value
+    j_hat = top if claimed == "top" else data.summary.discounted_mean
+    meta = dataclasses.replace(pf.metadata, j_hat=j_hat)
     path = save_policy(tmp_path / f"{claimed}.pt", PolicyFile(pf.net, meta, pf.model))
     r = cli("eval", path, "--episodes", "3")
     assert r.exit_code == 0, r.output

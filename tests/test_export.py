@@ -26,6 +26,7 @@ from nopg_cli.export import (
     run_loader,
 )
 from nopg_cli.policy import PolicyFile, load_policy, make_policy, save_policy
+from nopg_cli.policy_metadata import PolicyMetadata
 
 REPO = Path(__file__).resolve().parent.parent
 TASK_LOW, TASK_HIGH = np.array([-1.0]), np.array([1.0])  # mountaincar's action bounds
@@ -49,7 +50,7 @@ def write_policy(path: Path, variant: str, seed: int = 3) -> Path:
         "data_fingerprint": f"test-{variant}-{seed}",
         "package_version": __version__,
     }
-    return save_policy(path, PolicyFile(net=net, metadata=meta, model={}))
+    return save_policy(path, PolicyFile(net=net, metadata=PolicyMetadata(**meta), model={}))
 
 
 @pytest.fixture(scope="module")

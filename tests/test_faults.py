@@ -225,7 +225,7 @@ def test_a_failed_save_keeps_the_fit_under_a_rescue_name(cli, fitted, tmp_path, 
     one_line_error(r, "rescued")
     assert not out.exists()
     rescued = Path(r.stderr.split("saved as ")[1].strip())
-    assert rescued.parent == tmp_path and load_policy(rescued).metadata["task"] == "mountaincar"
+    assert rescued.parent == tmp_path and load_policy(rescued).metadata.task == "mountaincar"
 
 
 def test_non_finite_policy_is_never_saved(tmp_path, fitted):

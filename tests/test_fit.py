@@ -41,7 +41,7 @@ def test_save_load_gives_identical_actions(tmp_path, variant):
     obs = torch.as_tensor(np.random.default_rng(0).uniform(-1, 1, (64, 3)))
     with torch.no_grad():
         torch.testing.assert_close(loaded.net.mean_std(obs), pf.net.mean_std(obs), rtol=0, atol=0)
-    assert loaded.metadata["variant"] == variant and loaded.metadata["k"] >= 1
+    assert loaded.metadata.variant == variant and loaded.metadata.k >= 1
     for key in ("support_states", "q", "mu", "h_s", "h_a"):
         torch.testing.assert_close(loaded.model[key], pf.model[key])
     # Actions stay inside the bounds whatever the input.
@@ -56,9 +56,7 @@ def test_same_seed_same_policy_and_other_seed_differs(tmp_path):
     c, _ = quick_fit(tmp_path, "s", seed=2)
     for (k, va), vb in zip(a.net.state_dict().items(), b.net.state_dict().values(), strict=True):
         assert torch.equal(va, vb), k
-    assert [h["j_hat"] for h in a.metadata["history"]] == [
-        h["j_hat"] for h in b.metadata["history"]
-    ]
+    assert [h["j_hat"] for h in a.metadata.history] == [h["j_hat"] for h in b.metadata.history]
     assert not torch.equal(a.net.mean_head.weight, c.net.mean_head.weight)
 
 
@@ -88,7 +86,7 @@ def test_interrupt_keeps_the_policy_so_far(tmp_path, monkeypatch):
     pf, state = run_fit(demos, task, FitConfig(iterations=50), progress=False)
     assert state.stop_reason == "interrupted"
     assert len(state.history) == 4  # updates 0..3 ran; the 5th evaluation was interrupted
-    assert pf.metadata["stop_reason"] == "interrupted"
+    assert pf.metadata.stop_reason == "interrupted"
 
 
 def test_nan_stops_with_last_good_policy(tmp_path, monkeypatch):
@@ -108,7 +106,7 @@ def test_nan_stops_with_last_good_policy(tmp_path, monkeypatch):
     pf, state = run_fit(demos, task, FitConfig(iterations=20), progress=False)
     assert state.stop_reason and "non-finite" in state.stop_reason
     assert all(torch.isfinite(p).all() for p in pf.net.parameters())
-    assert np.isfinite(pf.metadata["j_hat"])
+    assert np.isfinite(pf.metadata.j_hat)
 
 
 def test_degenerate_data_errors_or_falls_back(tmp_path, make_demos):
@@ -128,8 +126,8 @@ def test_degenerate_data_errors_or_falls_back(tmp_path, make_demos):
         metadata=d.metadata,
     )
     pf, state = run_fit(same, task, FitConfig(iterations=3), progress=False)
-    assert np.isfinite(pf.metadata["j_hat"]) and state.stop_reason is None
-    assert pf.metadata["h_s"] == [1.0, 1.0]
+    assert np.isfinite(pf.metadata.j_hat) and state.stop_reason is None
+    assert pf.metadata.h_s == [1.0, 1.0]
 
 
 def test_policy_stays_within_the_demonstrated_actions(tmp_path):
@@ -140,7 +138,7 @@ def test_policy_stays_within_the_demonstrated_actions(tmp_path):
         metadata=demos.metadata,
     )
     pf, _ = run_fit(narrow, task, FitConfig(iterations=30, lr=0.1), progress=False)
-    assert pf.metadata["action_low"] == [-1.0] and pf.metadata["action_high"] == [0.5]
+    assert pf.metadata.action_low == [-1.0] and pf.metadata.action_high == [0.5]
     obs = torch.as_tensor(np.random.default_rng(0).uniform(-8, 8, size=(2000, 3)))
     with torch.no_grad():
         acts = pf.net(obs)
@@ -215,8 +213,8 @@ def test_cli_fit_end_to_end(tmp_path, cli):
     assert r.exit_code == 0, r.output
     assert "J_hat" in r.output and out.exists()
     pf = load_policy(out)
-    assert pf.metadata["task"] == "mountaincar"
-    assert pf.metadata["n"] == load_demos(demo).n
+    assert pf.metadata.task == "mountaincar"
+    assert pf.metadata.n == load_demos(demo).n
     before = out.read_bytes()
     r = cli("fit", demo, "--iterations", "5", "--out", out, "--quiet")
     assert r.exit_code == 2 and "already exists" in r.stderr
@@ -237,7 +235,7 @@ def test_cli_fit_end_to_end(tmp_path, cli):
     r = cli("fit", demo, "--iterations", "2", "--out", out, "--quiet", "--force", "--precision",
             "float32")  # fmt: skip
     assert r.exit_code == 0, r.output
-    assert load_policy(out).metadata["kernel_dtype"] == "float32"
+    assert load_policy(out).metadata.kernel_dtype == "float32"
 
 
 def test_float32_iterative_fit_tracks_float64_exact(tmp_path):
@@ -248,13 +246,13 @@ def test_float32_iterative_fit_tracks_float64_exact(tmp_path):
     exact = run_fit(demos, task, cfg, progress=False)
     cfg = FitConfig(iterations=20, precision="float32", solver="krylov")
     fast = run_fit(demos, task, cfg, progress=False)
-    assert fast[0].metadata["kernel_dtype"] == "float32"
-    assert exact[0].metadata["solver"]["updates_by"] == {"direct": 20}
-    assert fast[0].metadata["solver"]["updates_by"] == {"krylov": 20}
+    assert fast[0].metadata.kernel_dtype == "float32"
+    assert exact[0].metadata.solver["updates_by"] == {"direct": 20}
+    assert fast[0].metadata.solver["updates_by"] == {"krylov": 20}
     j_exact = np.array([h["j_hat"] for h in exact[1].history])
     j_fast = np.array([h["j_hat"] for h in fast[1].history])
     np.testing.assert_allclose(j_fast, j_exact, rtol=2e-3)
-    assert exact[0].metadata["k"] == fast[0].metadata["k"]
+    assert exact[0].metadata.k == fast[0].metadata.k
 
 
 def test_cli_fit_warns_when_data_cannot_rank_policies(tmp_path, cli):
@@ -268,7 +266,7 @@ def test_cli_fit_warns_when_data_cannot_rank_policies(tmp_path, cli):
     assert r.exit_code == 0, r.output
     assert f"warning: {demo}: every transition has reward -1" in r.stderr
     assert "nothing to learn" in r.stderr
-    assert load_policy(out).metadata["warnings"]
+    assert load_policy(out).metadata.warnings
     # Data that reach the flag can rank policies: no warning.
     good, out2 = tmp_path / "mc.npz", tmp_path / "mc.pt"
     # Seeded: one scripted episode in five misses the flag, so a fresh seed failed 1 run in 25.
@@ -278,7 +276,7 @@ def test_cli_fit_warns_when_data_cannot_rank_policies(tmp_path, cli):
     assert load_demos(good).terminated.any()
     r = cli("fit", good, "--iterations", "2", "--out", out2, "--quiet")
     assert r.exit_code == 0 and "nothing to learn" not in r.stderr
-    assert not any("nothing to learn" in w for w in load_policy(out2).metadata["warnings"])
+    assert not any("nothing to learn" in w for w in load_policy(out2).metadata.warnings)
 
 
 def test_cli_fit_refuses_mixed_tasks(tmp_path, cli):
@@ -365,7 +363,7 @@ def test_zero_pessimism_fit_ignores_the_support_measure(tmp_path):
     (a, sa), (b, sb) = runs
     assert [h["j_hat"] for h in sa.history] == [h["j_hat"] for h in sb.history]
     assert torch.equal(a.net.mean_head.weight, b.net.mean_head.weight)
-    assert a.metadata["selection"]["starts_tried"] == {}
+    assert a.metadata.selection["starts_tried"] == {}
 
 
 def test_ascent_guard_restores_the_best_policy_and_halves_the_step(tmp_path):
@@ -440,16 +438,16 @@ def test_pessimistic_fit_reports_its_bandwidth_sensitivity(tmp_path, monkeypatch
     demos, task = grid_demos(tmp_path)
     cfg = FitConfig(iterations=3, solver="direct")
     pf, _ = run_fit(demos, task, cfg, progress=False)
-    alt = pf.metadata["support"]["j_hat_state_bandwidth"]
+    alt = pf.metadata.support.j_hat_state_bandwidth
     assert set(alt) == {"0.7", "1.4"} and all(np.isfinite(list(alt.values())))
     assert len(set(alt.values())) == 2  # the kernel's reach does change Ĵ
     monkeypatch.setattr(fit_mod, "SENSITIVITY_FACTORS", (1.0,))
     again, _ = run_fit(demos, task, cfg, progress=False)
-    assert again.metadata["support"]["j_hat_state_bandwidth"]["1"] == pytest.approx(
-        again.metadata["j_hat"], rel=1e-9
+    assert again.metadata.support.j_hat_state_bandwidth["1"] == pytest.approx(
+        again.metadata.j_hat, rel=1e-9
     )
     eq34, _ = run_fit(demos, task, FitConfig(iterations=3, pessimism=0.0), progress=False)
-    assert "j_hat_state_bandwidth" not in eq34.metadata["support"]
+    assert eq34.metadata.support.j_hat_state_bandwidth is None
 
 
 def test_our_adam_moves_weights_bit_for_bit_like_torchs():
@@ -503,9 +501,9 @@ def test_restarts_keep_the_best_final_j_hat():
     demos, task = synthetic_demos((8, 8, 8)), get_task("mountaincar")
     one, _ = run_fit(demos, task, FitConfig(seed=0, iterations=3), progress=False)
     three, _ = run_fit(demos, task, FitConfig(seed=0, iterations=3, restarts=3), progress=False)
-    tried = three.metadata["selection"]["restart_j_hats"]
+    tried = three.metadata.selection["restart_j_hats"]
     assert len(tried) == 2
-    assert three.metadata["j_hat"] == max([one.metadata["j_hat"], *tried])
+    assert three.metadata.j_hat == max([one.metadata.j_hat, *tried])
 
 
 def test_fit_options_default_to_fit_config():
@@ -537,10 +535,10 @@ def test_fit_options_default_to_fit_config():
 def test_rival_fit_keeps_the_policy_the_pessimistic_model_rates_higher(tmp_path):
     demos, task = grid_demos(tmp_path)
     pf, _ = run_fit(demos, task, FitConfig(iterations=3, rival=True), progress=False)
-    sel = pf.metadata["selection"]
+    sel = pf.metadata.selection
     assert {"rival_j_hat", "own_j_hat"} <= set(sel)
     kept = sel["rival_j_hat"] if sel["chosen"] == "eq34" else sel["own_j_hat"]
-    assert kept == max(sel["rival_j_hat"], sel["own_j_hat"]) == pf.metadata["j_hat"]
+    assert kept == max(sel["rival_j_hat"], sel["own_j_hat"]) == pf.metadata.j_hat
 
 
 def test_data_warn_when_failures_come_after_the_discount_horizon():

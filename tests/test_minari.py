@@ -92,7 +92,7 @@ def test_fit_reads_a_minari_dataset_written_by_another_tool(tmp_path, cli):
     out = tmp_path / "p.pt"
     r = cli("fit", "minari:peer/pendulum-random-v0", "--iterations", "2", "--out", out, "--quiet")
     assert r.exit_code == 0, r.stderr
-    assert load_policy(out).metadata["data_files"] == ["minari:peer/pendulum-random-v0"]
+    assert load_policy(out).metadata.data_files == ["minari:peer/pendulum-random-v0"]
 
 
 def test_an_id_not_on_this_machine_is_never_downloaded(cli, minari_root):

@@ -133,7 +133,7 @@ def test_fit(tmp_path, nopg_process, demo, phase, sig):
     elif phase == "updates":
         assert proc.returncode == 0, stderr
         assert "stopped early: interrupted" in stderr
-        assert load_policy(out).metadata["stop_reason"] == "interrupted"
+        assert load_policy(out).metadata.stop_reason == "interrupted"
     else:  # the signal may land before or after the first update: each ends cleanly
         assert proc.returncode in (0, 130), stderr
         assert out.exists() == (proc.returncode == 0)
