@@ -11,7 +11,7 @@ import threading
 from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import click
 import numpy as np
@@ -19,6 +19,9 @@ import numpy as np
 from nopg_cli import __version__
 from nopg_cli.errors import NopgError
 from nopg_cli.files import check_writable, deferred_signals, refuse_existing, refuse_own_input
+
+if TYPE_CHECKING:  # the CLI imports the package lazily, per command
+    from nopg_cli.policy_metadata import PolicyMetadata
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -605,26 +608,29 @@ def fit(
         click.echo("interrupted before the first policy update: nothing to save", err=True)
         sys.exit(130)
     save_fitted(out, pf, overwrite=force)
-    m = pf.metadata
-    sp = m.support
-    assert sp is not None and m.j_hat is not None  # fit writes both
-    click.echo(
-        f"wrote {out}: NOPG-{variant.upper()} on {m.n} transitions, "
-        f"J_hat {m.j_hat:.4g}, k {m.k}, h_s {_fmt(m.h_s)}, "
-        f"h_a {_fmt(m.h_a)} (widened x{_fmt(m.action_widening)}), "
-        + (
-            f"{100 * (1 - sp.off_data):.0f}% of its predicted visits supported by the data"
-            if sp.off_data is not None
-            else "support of its predicted visits not measured"
-        )
-        + f" (pessimism {sp.pessimism:g})"
-    )
-    for line in m.warnings:
+    click.echo(_fit_summary(out, pf.metadata))
+    for line in pf.metadata.warnings:
         click.echo(f"warning: {', '.join(map(str, files))}: {line}", err=True)
     if state.stop_reason:
         click.echo(f"stopped early: {state.stop_reason}; saved the last good policy", err=True)
         if state.stop_reason != "interrupted":
             sys.exit(1)
+
+
+def _fit_summary(out: Path, m: PolicyMetadata) -> str:
+    """fit's one line on what it wrote."""
+    sp = m.support
+    supported = (
+        f"{100 * (1 - sp.off_data):.0f}% of its predicted visits supported by the data"
+        if sp is not None and sp.off_data is not None
+        else "support of its predicted visits not measured"
+    )
+    return (
+        f"wrote {out}: NOPG-{m.variant.upper()} on {m.n} transitions, "
+        f"J_hat {m.j_hat:.4g}, k {m.k}, h_s {_fmt(m.h_s)}, "
+        f"h_a {_fmt(m.h_a)} (widened x{_fmt(m.action_widening)}), {supported}"
+        + (f" (pessimism {sp.pessimism:g})" if sp is not None else "")
+    )
 
 
 # fit's options that take comma-separated numbers (one per dimension).

@@ -62,6 +62,21 @@ def test_results_stitches_sections_and_reroots_images(tmp_path):
     assert "Not run yet: `lqr_gradient.md` is missing." in text
 
 
+def test_hand_written_notes_are_labelled_and_flagged_when_stale(tmp_path):
+    reports, notes = tmp_path / "results", tmp_path / "notes"
+    reports.mkdir()
+    notes.mkdir()
+    (reports / "pendulum_grid.md").write_text("# P\n\nfinished x, commit abc1234, x86\n")
+    (notes / "pendulum_grid.md").write_text("Written for commit abc1234.\n\nIt works.\n")
+    (notes / "intro.md").write_text("Preamble by hand.\n")
+    text = results.build(reports, notes)
+    assert "Preamble by hand." in text
+    assert "**Interpretation** (hand-written, `notes/pendulum_grid.md`" in text
+    assert "It works." in text and "reread this" not in text
+    (reports / "pendulum_grid.md").write_text("# P\n\nfinished y, commit def5678, x86\n")
+    assert "rerun at commit def5678; reread this" in results.build(reports, notes)
+
+
 def test_peers_quick_mode_in_its_own_environment(tmp_path):
     """The peers benchmark runs in .venv-peers (d3rlpy pins gymnasium 1.0.0): make builds it,
     and the quick run writes a row for NOPG-D and each d3rlpy algorithm on the same data."""
