@@ -7,6 +7,7 @@ program just says so and exits 130; from ``cli.main`` on, each command handles t
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 from types import FrameType
@@ -23,7 +24,34 @@ def run() -> None:
     from nopg_cli.cli import main
 
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    main()
+    from nopg_cli import cli
+
+    try:
+        main()
+    except SystemExit as e:
+        if cli.INTERRUPTS:
+            _exit_now(e.code)
+        raise
+
+
+def _exit_now(code: object) -> None:
+    """Exit with ``code`` at once, after a handled Ctrl+C or SIGTERM. Left to the normal
+    interpreter shutdown, ``nopg fit`` interrupted about 1.3 s after start (amid the lazy
+    imports of torch's stack) ended killed by SIGINT (status −2) in 7 of 12 tries, although
+    the command had caught the signal, said so and chosen 130; where in the shutdown the
+    SIGINT comes from is not pinned down. Every file is complete by now (atomic renames),
+    so skipping the exit handlers loses nothing; stdout and stderr are flushed first."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if code is None:
+        status = 0
+    elif isinstance(code, int):
+        status = code
+    else:
+        sys.stderr.write(f"{code}\n")
+        sys.stderr.flush()
+        status = 1
+    os._exit(status)
 
 
 if __name__ == "__main__":

@@ -90,9 +90,15 @@ def main() -> None:
     if threading.current_thread() is threading.main_thread():
         # SIGTERM (a scheduler, `kill`) stops like Ctrl+C: each command saves what it has.
         signal.signal(signal.SIGTERM, _interrupt)
+        signal.signal(signal.SIGINT, _interrupt)
+
+
+# Signals ``_interrupt`` turned into KeyboardInterrupt in this process (``__main__`` reads it).
+INTERRUPTS: list[int] = []
 
 
 def _interrupt(signum: int, frame: Any) -> None:
+    INTERRUPTS.append(signum)
     raise KeyboardInterrupt
 
 

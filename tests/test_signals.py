@@ -206,3 +206,21 @@ def test_minari_export(tmp_path, monkeypatch, nopg_process, demo, sig):
     else:  # whatever a kill left, the next export tidies (test_minari) and reads on
         subprocess.run([*argv, "--force"], env=env, cwd=REPO, check=True, capture_output=True)
     assert load_minari("sig-v0").n == load_demos(demo).n  # the dataset is always there
+
+
+def test_an_exit_after_a_handled_interrupt_keeps_its_status_and_output(tmp_path):
+    """After an interrupt, ``python -m nopg_cli`` leaves through ``os._exit`` (see
+    ``__main__._exit_now``): the status is the command's and what it printed is flushed."""
+    code = (
+        "import sys\n"
+        "import nopg_cli.cli as cli\n"
+        "cli.INTERRUPTS.append(15)\n"
+        "sys.argv = ['nopg', '--version']\n"
+        "from nopg_cli.__main__ import run\n"
+        "run()\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "nopg, version" in r.stdout, (r.returncode, r.stdout, r.stderr)
+    bad = code.replace("'--version'", "'--no-such-option'")
+    r = subprocess.run([sys.executable, "-c", bad], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no such option" in r.stderr.lower(), r.stderr
