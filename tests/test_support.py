@@ -193,3 +193,32 @@ def test_halt_value_is_the_worst_outcome():
     two = [slice(0, 3), slice(3, 6)]
     both = np.concatenate([alive, steps])
     assert halt_value(both, np.r_[cut, ended], two, 0.5, can_end=False) == pytest.approx(-1.75)
+
+
+@pytest.mark.parametrize("variant", ["d", "s"])
+def test_row_blocks_do_not_change_the_evaluation(variant, monkeypatch):
+    """The rows, leak and NOPG-S pull computed in blocks of a few rows (as n = 10⁴ runs) give
+    the one-block result: values, q, μ and the policy gradient."""
+    from nopg_cli.nopg import objective
+
+    data, model, net = pessimistic_setup(variant, n=20, da=2, seed=4)
+    S2, mu0 = torch.as_tensor(data[3]), torch.as_tensor(data[5])
+    gen = torch.Generator().manual_seed(1)
+    z = 5 if variant == "s" else 1
+    eta = torch.randn((len(S2), z, 2), generator=gen, dtype=F64) if variant == "s" else None
+    eta0 = torch.randn((len(mu0), z, 2), generator=gen, dtype=F64) if variant == "s" else None
+
+    def run():
+        ev = evaluate(model, VARIANTS[variant], net.draws(S2, eta), net.draws(mu0, eta0), 20)
+        return ev, torch.autograd.grad(ev.surrogate, list(net.parameters()))
+
+    one, g_one = run()
+    monkeypatch.setattr(objective, "CHUNK_ELEMENTS", 3 * z * 20)  # blocks of 3 rows
+    assert len(objective.row_blocks(20, z * 20)) == 7
+    blocks, g_blocks = run()
+    assert blocks.j_hat == pytest.approx(one.j_hat, rel=1e-12)
+    np.testing.assert_allclose(blocks.q, one.q, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(blocks.mu, one.mu, rtol=1e-12, atol=1e-12)
+    assert any(float(g.abs().max()) > 0 for g in g_one)
+    for a, b in zip(g_blocks, g_one, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)

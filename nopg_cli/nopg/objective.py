@@ -208,6 +208,27 @@ def draw_logits(model: Model, act_next: Tensor) -> Tensor:
     return action_logits(model.next_nb.log_psi, model.nbr_actions_next, act_next, model.h_a)
 
 
+# Elements of (m, Z, K) per pass of the row computations. NOPG-S's Z = 15 draws make its
+# (n, Z, K) tensors ~80 MB at n = 10⁴ (float32), so each of their dozen elementwise passes
+# went to memory; in blocks of this size the temporaries stay in the 32 MiB L3 cache. NOPG-D
+# (Z = 1) gets blocks of thousands of rows, so few extra calls.
+CHUNK_ELEMENTS = 1 << 19
+
+
+def row_blocks(n: int, per_row: int) -> list[slice]:
+    """Consecutive row ranges covering 0..n, each of about ``CHUNK_ELEMENTS / per_row`` rows."""
+    step = max(1, CHUNK_ELEMENTS // max(1, per_row))
+    return [slice(a, min(a + step, n)) for a in range(0, n, step)]
+
+
+def draw_softmax(model: Model, act_next: Tensor, rows: slice) -> Tensor:
+    """The per-draw row softmaxes s_z of next states ``rows``, (m, Z, K); act_next: (n, Z, dA)."""
+    logits = action_logits(
+        model.next_nb.log_psi[rows], model.nbr_actions_next[rows], act_next[rows], model.h_a
+    )
+    return torch.softmax(logits, dim=2)
+
+
 def deterministic_logits(model: Model, act_next: Tensor) -> Tensor:
     """NOPG-D's row logits ℓᵢⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − π(s′ᵢ))/h‖² over the K candidates,
     (n, K); act_next: (n, 1, dA). P̂ᵢ is their softmax: the Gaussian's normalising constant
@@ -261,7 +282,6 @@ def policy_pull(
 
 def stochastic_pull(
     model: Model,
-    draws: Tensor,
     vals: Tensor,
     pos: Tensor,
     mass: Tensor,
@@ -275,22 +295,30 @@ def stochastic_pull(
     candidates, kept set T (the top k of ε_i), P̂ᵢⱼ = εᵢⱼ / Eᵢ with Eᵢ = Σ_{j∈T} εᵢⱼ. Then
     ∂(P̂q)ᵢ/∂a_z = (1/(Z Eᵢ)) Σ_{j∈T} s_zj (qⱼ − (P̂q)ᵢ)(aⱼ − ā_z)/h², ā_z = Σ_{l≤K} s_zl aₗ
     (the softmax's own mean action), so no autograd graph over the n·Z·K weights is needed.
-    draws: (n, Z, K) the s_z; vals, pos: (n, k) P̂'s kept entries and their candidate
-    positions; mass: (n,) Eᵢ, 0 for terminal rows; act_next: (n, Z, dA); qk: (n, k) q at
-    the kept columns; mu: (n,).
+    With cⱼ = qⱼ − (P̂q)ᵢ on T and 0 elsewhere, Σ_{j∈T} s_zj (qⱼ − (P̂q)ᵢ)(aⱼ − ā_z) =
+    (s_z·(c∘a)) − (s_z·c)(s_z·a): one product of the draws with [a, c, c∘a] per row.
+    vals, pos: (n, k) P̂'s kept entries and their candidate positions; mass: (n,) Eᵢ, 0 for
+    terminal rows; act_next: (n, Z, dA); qk: (n, k) q at the kept columns; mu: (n,). The
+    s_z are recomputed block by block (``row_blocks``): cheaper than keeping (n, Z, K).
     """
-    n, Z, _ = draws.shape
-    dA = act_next.shape[2]
-    nbr = model.nbr_actions_next
-    s_kept = torch.gather(draws, 2, pos.unsqueeze(1).expand(-1, Z, -1))  # (n, Z, k)
+    n, Z, dA = act_next.shape
+    nbr = model.nbr_actions_next  # (n, K, dA)
     pq = (vals * qk).sum(1, keepdim=True)
-    w = s_kept * (qk - pq).unsqueeze(1)  # (n, Z, k)
-    a_bar = torch.bmm(draws, nbr)  # (n, Z, dA)
-    a_kept = torch.gather(nbr, 1, pos.unsqueeze(-1).expand(-1, -1, dA))  # (n, k, dA)
-    g = torch.bmm(w, a_kept) - a_bar * w.sum(2, keepdim=True)  # Σ_j w (a_j − ā_z)
+    c = torch.zeros(nbr.shape[:2], dtype=vals.dtype, device=vals.device)
+    c.scatter_(1, pos, qk - pq)  # (n, K): qⱼ − (P̂q)ᵢ on the kept candidates, 0 elsewhere
+    # Each row's s_z sum to 1, so a per-row shift of the aⱼ cancels: centred, float32 does
+    # not lose the difference of two large products.
+    ac = nbr - nbr.mean(dim=1, keepdim=True)
+    X = torch.cat([ac, c.unsqueeze(2), c.unsqueeze(2) * ac], dim=2)  # (n, K, 2 dA + 1)
     live = mass > 0
     scale = torch.where(live, 1.0 / (Z * mass.clamp_min(torch.finfo(mass.dtype).tiny)), 0.0)
-    return model.gamma * (mu * scale)[:, None, None] * g / (model.h_a * model.h_a)
+    weight = (mu * scale)[:, None, None]
+    out = torch.empty_like(act_next)
+    for b in row_blocks(n, Z * nbr.shape[1]):
+        Y = torch.bmm(draw_softmax(model, act_next, b), X[b])  # (m, Z, 2 dA + 1)
+        g = Y[..., dA + 1 :] - Y[..., dA : dA + 1] * Y[..., :dA]  # Σ_j s c (a_j − ā_z)
+        out[b] = model.gamma * weight[b] * g / (model.h_a * model.h_a)
+    return out
 
 
 def sparse_rows(model: Model, act_next: Tensor, k: int) -> tuple[Tensor, Tensor]:
@@ -356,24 +384,28 @@ def row_leak(model: Model, act_next: Tensor, grad: bool = True) -> Leak:
     sup = model.support
     assert sup is not None
     log_psi, nbr = model.next_nb.log_psi, model.nbr_actions_next
-    logits = action_logits(log_psi, nbr, act_next, sup.h)  # (n, Z, K)
-    log_d0 = torch.logsumexp(logits, dim=2)
-    log_d = log_d0
-    if model.next_shift is not None:  # back to the density the threshold was made with
-        log_d = log_d0 + model.next_shift.to(log_d0.dtype).unsqueeze(1)
-    u_raw = (sup.log_tau - log_d) / sup.width
-    u = u_raw.clamp(0.0, 1.0)
-    live = (~model.terminal).to(u.dtype)
-    z = act_next.shape[1]
+    n, z, _ = act_next.shape
+    live = (~model.terminal).to(act_next.dtype)
+    u = torch.empty((n, z), dtype=act_next.dtype, device=act_next.device)
     dlam = torch.zeros_like(act_next)
-    if grad and sup.beta > 0:
-        ramp = (u_raw > 0) & (u_raw < 1)  # (n, Z)
-        on = torch.nonzero(ramp.any(1)).squeeze(1)
-        if len(on):
-            w = torch.exp(logits[on] - log_d0[on].unsqueeze(2))
-            g = (torch.bmm(w, nbr[on]) - act_next[on]) / (sup.h * sup.h)  # ∂log d/∂a
-            ramp_on = ramp[on].to(g.dtype).unsqueeze(2)
-            dlam[on] = -(sup.beta / sup.width) * ramp_on * g * (live[on] / z)[:, None, None]
+    for b in row_blocks(n, z * nbr.shape[1]):
+        logits = action_logits(log_psi[b], nbr[b], act_next[b], sup.h)  # (m, Z, K)
+        log_d0 = torch.logsumexp(logits, dim=2)
+        log_d = log_d0
+        if model.next_shift is not None:  # back to the density the threshold was made with
+            log_d = log_d0 + model.next_shift[b].to(log_d0.dtype).unsqueeze(1)
+        u_raw = (sup.log_tau - log_d) / sup.width
+        u[b] = u_raw.clamp(0.0, 1.0)
+        if grad and sup.beta > 0:
+            ramp = (u_raw > 0) & (u_raw < 1)  # (m, Z)
+            on = torch.nonzero(ramp.any(1)).squeeze(1)
+            if len(on):
+                w = torch.exp(logits[on] - log_d0[on].unsqueeze(2))
+                rows_on = on + b.start
+                g = (torch.bmm(w, nbr[rows_on]) - act_next[rows_on]) / (sup.h * sup.h)
+                ramp_on = ramp[on].to(g.dtype).unsqueeze(2)  # g: ∂log d/∂a
+                tail = (live[rows_on] / z)[:, None, None]
+                dlam[rows_on] = -(sup.beta / sup.width) * ramp_on * g * tail
     return Leak(lam=(sup.beta * u).mean(1) * live, grad=dlam, u=u.mean(1) * live)
 
 

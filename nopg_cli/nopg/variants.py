@@ -18,8 +18,9 @@ from nopg_cli.nopg.objective import (
     Leak,
     Model,
     deterministic_rows,
-    draw_logits,
+    draw_softmax,
     policy_pull,
+    row_blocks,
     stochastic_pull,
     transition_rows,
 )
@@ -30,14 +31,13 @@ from nopg_cli.nopg.sparse import renormalised_top
 class Rows:
     """P̂'s kept entries for one policy, no graph: values (n, k), 0 at terminal rows; their
     positions among the K candidates (n, k); P̂'s CSR columns (n, k) int32; the full (n, K)
-    rows when asked for (k* checks); and, for NOPG-S, the per-draw softmaxes (n, Z, K) and
-    the mass the kept entries had before renormalising (n,)."""
+    rows when asked for (k* checks); and, for NOPG-S, the mass the kept entries had before
+    renormalising (n,)."""
 
     vals: Tensor
     pos: Tensor
     cols: Tensor
     full: Tensor | None
-    draws: Tensor | None = None
     mass: Tensor | None = None
 
 
@@ -106,12 +106,16 @@ class Stochastic:
     stochastic = True
 
     def rows(self, model: Model, act_next: Tensor, k: int, full: bool) -> Rows:
-        draws = torch.softmax(draw_logits(model, act_next), dim=2)  # (n, Z, K)
+        n, Z, _ = act_next.shape
+        K = model.next_nb.k
+        eps = torch.empty((n, K), dtype=act_next.dtype, device=act_next.device)
+        for b in row_blocks(n, Z * K):  # ε = mean of the draws' softmaxes (Eq. 46)
+            eps[b] = draw_softmax(model, act_next, b).mean(1)
         terminal = torch.nonzero(model.terminal).squeeze(1)
-        eps = draws.mean(1).index_fill_(0, terminal, 0.0)  # transition_rows
+        eps.index_fill_(0, terminal, 0.0)  # transition_rows
         vals, pos, mass = renormalised_top(eps, k)
         vals.index_fill_(0, terminal, 0.0)
-        return Rows(vals, pos, _kept_columns(model, pos, k), eps if full else None, draws, mass)
+        return Rows(vals, pos, _kept_columns(model, pos, k), eps if full else None, mass)
 
     def p_term(self, model, rows, P, q, mu, keep, leak, act_next):
         vals, cols = rows.vals, rows.cols
@@ -122,9 +126,9 @@ class Stochastic:
         value = model.gamma * float((mut.unsqueeze(1) * vals * qk).sum())
         if not act_next.requires_grad:
             return value, None
-        assert rows.draws is not None and rows.mass is not None
+        assert rows.mass is not None
         with torch.no_grad():
-            pull = stochastic_pull(model, rows.draws, vals, rows.pos, rows.mass, act_next, qk, mut)
+            pull = stochastic_pull(model, vals, rows.pos, rows.mass, act_next, qk, mut)
             if keep is not None and leak is not None and model.support is not None:
                 pq = (vals * qk).sum(1)
                 mu_t = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
