@@ -21,7 +21,7 @@ from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_a
 from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import Evaluation, Model, build_model, evaluate, row_bound
 from nopg_cli.nopg.solve import DIRECT_MAX_N, SOLVERS, SolverConfig, make_solver
-from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k
+from nopg_cli.nopg.sparse import Selection, choose_k, mean_kl_per_k
 from nopg_cli.nopg.support import (
     SUPPORT_RATIO,
     SUPPORT_WIDTH,
@@ -438,6 +438,7 @@ class Updater:
         self.draws = Draws(cfg, n, len(prep.mu0_states), len(prep.action_low))
         self.opt = Adam(net.parameters(), lr=cfg.lr)
         self.solver = make_solver(SolverConfig(method=cfg.solver))
+        self.selection = Selection()  # each row's top k, refreshed where it changed
 
     def evaluate(
         self, k: int, grad: bool = True, rows: bool = False, support: bool = False
@@ -453,6 +454,7 @@ class Updater:
                 self.solver,
                 with_rows=rows,
                 with_support=support,
+                selection=self.selection,
             )
 
     def backward(self, ev: Evaluation) -> bool:

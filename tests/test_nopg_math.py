@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from nopg_cli.errors import NopgError
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, silverman
@@ -496,3 +498,32 @@ def _halves_in_child() -> np.ndarray:
     from nopg_cli.nopg.threads import by_halves
 
     return by_halves(lambda r: r * 2, np.arange(5000))
+
+
+@given(
+    m=st.integers(1, 3000),
+    K=st.integers(2, 40),
+    data=st.data(),
+)
+@settings(max_examples=40, deadline=None)
+def test_a_carried_selection_is_always_the_top_k(m, K, data):
+    """``Selection`` reuses a row's previous top k only while it is still the top k: over a
+    sequence of small moves, a k change and NaN rows, its set equals a fresh selection's
+    (scores without ties, so the top k is unique)."""
+    from nopg_cli.nopg.sparse import Selection, top_positions
+
+    seed = data.draw(st.integers(0, 2**16))
+    gen = torch.Generator().manual_seed(seed)
+    k = data.draw(st.integers(1, K - 1))
+    sel = Selection()
+    scores = torch.randn((m, K), generator=gen)
+    for step in range(6):
+        if step == 3:
+            k = data.draw(st.integers(1, K - 1))
+        if step == 4:
+            scores[0, 0] = float("nan")
+        got = torch.sort(sel.top(scores, k), 1).values
+        fresh = torch.sort(top_positions(scores, k), 1).values
+        finite = torch.isfinite(scores).all(1)
+        assert torch.equal(got[finite], fresh[finite])
+        scores = scores + 0.05 * torch.randn((m, K), generator=gen)  # most rows keep their set

@@ -28,7 +28,7 @@ from torch import Tensor
 from nopg_cli.nopg.kernels import action_logits, epsilon, log_epsilon, log_gauss
 from nopg_cli.nopg.neighbours import Neighbours, truncation_bound
 from nopg_cli.nopg.solve import Solver, SolveStats, make_solver, transition_matrix
-from nopg_cli.nopg.sparse import top_k, top_positions
+from nopg_cli.nopg.sparse import Selection, top_k, top_positions
 from nopg_cli.nopg.support import (
     Support,
     conditional,
@@ -237,15 +237,18 @@ def deterministic_logits(model: Model, act_next: Tensor) -> Tensor:
     return draw_logits(model, act_next).squeeze(1)
 
 
-def deterministic_rows(model: Model, act_next: Tensor, k: int) -> tuple[Tensor, Tensor]:
+def deterministic_rows(
+    model: Model, act_next: Tensor, k: int, selection: Selection | None = None
+) -> tuple[Tensor, Tensor]:
     """NOPG-D's kept entries before the terminal mask: values (n, k) and their positions
     among the K candidates (n, k). act_next: (n, 1, dA).
 
     ε_j ∝ exp(ℓ_j), so the renormalised top k of a row's softmax is the softmax of its top k
     logits. Differentiable in ``act_next``; ``evaluate`` calls it without a graph.
+    selection: the fit's ``sparse.Selection`` (None: a fresh top k).
     """
     logits = deterministic_logits(model, act_next)
-    pos = top_positions(logits, k)
+    pos = top_positions(logits, k, selection)
     if k < logits.shape[1]:
         logits = torch.gather(logits, 1, pos)
     return torch.softmax(logits, dim=1), pos
@@ -418,6 +421,7 @@ def evaluate(
     solver: Solver | None = None,
     with_rows: bool = False,
     with_support: bool = False,
+    selection: Selection | None = None,
 ) -> Evaluation:
     """Algorithm 1 lines 2–6 for the current policy's action draws.
 
@@ -426,7 +430,8 @@ def evaluate(
     draws; k: kept entries per row; solver: the fit's ``solve.Solver`` (its warm starts and
     preconditioner carry over between updates; None: a fresh default one); with_rows:
     also return the full (n, K) rows, needed only when k* is (re)checked (NOPG-D: an extra
-    pass); with_support: also return ``off_data`` when the model is not pessimistic.
+    pass); with_support: also return ``off_data`` when the model is not pessimistic;
+    selection: the fit's ``sparse.Selection``, carried between updates like the solver.
 
     A pessimistic model (``model.support.beta`` > 0) solves with P̂′ = diag(1 − λ)P̂ and
     r′ = r + γλV_halt, and its surrogate adds, per row, −γμᵢ((P̂q)ᵢ − V_halt) ∂λᵢ/∂a to
@@ -438,7 +443,7 @@ def evaluate(
     # The policy computes in float64; a float32 model takes its actions cast (differentiably).
     act_next, act_mu0 = act_next.to(model.dtype), act_mu0.to(model.dtype)
     with torch.no_grad():  # both variants' P̂ terms get their gradients in closed form
-        rows = variant.rows(model, act_next, k, with_rows)
+        rows = variant.rows(model, act_next, k, with_rows, selection)
         measure = model.support is not None and (model.pessimistic or with_support)
         lk = row_leak(model, act_next, grad=act_next.requires_grad) if measure else None
     eps0, halt0, u0 = initial_terms(model, act_mu0)

@@ -9,33 +9,78 @@ from torch import Tensor
 from nopg_cli.nopg.threads import by_halves
 
 
-def top_positions(scores: Tensor, k: int) -> Tensor:
+def top_positions(scores: Tensor, k: int, selection: Selection | None = None) -> Tensor:
     """(m, k) positions of each row's ``k`` largest scores (m, K), in no particular order.
 
     Not differentiable (a selection). On the CPU numpy's introselect is 2–3× faster than
     ``torch.topk`` for the k ≈ K/2…K these rows keep (10⁵ × 128: 72 ms against 190 ms), and
-    it runs on two threads, half the rows each (35 ms).
+    it runs on two threads, half the rows each (35 ms). ``selection``: the fit's
+    ``Selection``, which reuses the previous update's choice in the rows where it is still
+    the top k (the same set: only the order of a row's entries can differ).
     """
     K = scores.shape[1]
     if k >= K:
         return torch.arange(K, device=scores.device).expand(scores.shape[0], K)
     if scores.device.type != "cpu":
         return torch.topk(scores.detach(), k, dim=1, sorted=False).indices
-
-    def top(rows: np.ndarray) -> np.ndarray:
-        return np.argpartition(rows, K - k, axis=1)[:, K - k :]
-
-    pos = by_halves(top, scores.detach().numpy())  # stacking the halves makes it contiguous
-    return torch.from_numpy(np.ascontiguousarray(pos)).to(torch.int64)
+    if selection is not None:
+        return selection.top(scores.detach(), k)
+    return partition(scores.detach(), k)[:, K - k :]
 
 
-def renormalised_top(eps: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
+def partition(scores: Tensor, k: int) -> Tensor:
+    """(m, K) positions per row, the K − k smallest scores first and the k largest last.
+    CPU only."""
+    K = scores.shape[1]
+
+    def split(rows: np.ndarray) -> np.ndarray:
+        return np.argpartition(rows, K - k, axis=1)
+
+    part = by_halves(split, scores.numpy())  # stacking the halves makes it contiguous
+    return torch.from_numpy(np.ascontiguousarray(part)).to(torch.int64)
+
+
+class Selection:
+    """The fit's top-k choice per row, carried from one update to the next: the policy moves
+    a little per update, and 8 in 10 rows keep their top-k set (pendulum, 10⁴ random
+    samples), so only the others are partitioned again. A row keeps its previous choice
+    iff its smallest kept score is ≥ its largest dropped one, so the set is always the top
+    k (ties aside) and only the order of the entries within a row depends on the history."""
+
+    def __init__(self) -> None:
+        self.part: Tensor | None = None  # (m, K): dropped positions first, kept last
+        self.k = 0
+
+    def reset(self) -> None:
+        self.part = None
+
+    def top(self, scores: Tensor, k: int) -> Tensor:
+        m, K = scores.shape
+        part = self.part
+        if part is None or part.shape != (m, K) or self.k != k:
+            part = partition(scores, k)
+        else:
+            kept_min = torch.gather(scores, 1, part[:, K - k :]).amin(1)
+            dropped_max = torch.gather(scores, 1, part[:, : K - k]).amax(1)
+            # NaN scores compare False either way: such rows are partitioned again too.
+            stale = torch.nonzero(~(dropped_max <= kept_min)).squeeze(1)
+            if len(stale):
+                part = part.clone()
+                part[stale] = partition(scores[stale], k)
+        self.part, self.k = part, k
+        return part[:, K - k :]
+
+
+def renormalised_top(
+    eps: Tensor, k: int, selection: Selection | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
     """Each row's ``k`` largest weights renormalised to sum to 1: values (m, k), their
     positions (m, k) and the mass they kept before renormalising (m,); eps: (m, K).
 
     A row of zeros stays zero. Differentiable in ``eps`` (the selection itself is not).
+    ``selection``: as in ``top_positions``.
     """
-    pos = top_positions(eps, min(k, eps.shape[1]))
+    pos = top_positions(eps, min(k, eps.shape[1]), selection)
     kept = torch.gather(eps, 1, pos)
     mass = kept.sum(dim=1)
     return kept / mass.clamp_min(torch.finfo(kept.dtype).tiny).unsqueeze(1), pos, mass

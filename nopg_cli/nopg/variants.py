@@ -24,7 +24,7 @@ from nopg_cli.nopg.objective import (
     stochastic_pull,
     transition_rows,
 )
-from nopg_cli.nopg.sparse import renormalised_top
+from nopg_cli.nopg.sparse import Selection, renormalised_top
 
 
 @dataclass(frozen=True)
@@ -45,8 +45,11 @@ class Variant(Protocol):
     name: str
     stochastic: bool  # draws actions (Z per state, reparameterised) rather than one
 
-    def rows(self, model: Model, act_next: Tensor, k: int, full: bool) -> Rows:
-        """act_next: (n, Z, dA) action draws at the next states."""
+    def rows(
+        self, model: Model, act_next: Tensor, k: int, full: bool, selection: Selection | None
+    ) -> Rows:
+        """act_next: (n, Z, dA) action draws at the next states; selection: the fit's
+        top-k choice carried between updates (``sparse.Selection``), or None."""
         ...
 
     def p_term(
@@ -77,9 +80,11 @@ class Deterministic:
     name = "d"
     stochastic = False
 
-    def rows(self, model: Model, act_next: Tensor, k: int, full: bool) -> Rows:
+    def rows(
+        self, model: Model, act_next: Tensor, k: int, full: bool, selection: Selection | None
+    ) -> Rows:
         all_rows = transition_rows(model, act_next) if full else None
-        vals, pos = deterministic_rows(model, act_next, k)
+        vals, pos = deterministic_rows(model, act_next, k, selection)
         vals.index_fill_(0, torch.nonzero(model.terminal).squeeze(1), 0.0)
         return Rows(vals, pos, _kept_columns(model, pos, k), all_rows)
 
@@ -105,7 +110,9 @@ class Stochastic:
     name = "s"
     stochastic = True
 
-    def rows(self, model: Model, act_next: Tensor, k: int, full: bool) -> Rows:
+    def rows(
+        self, model: Model, act_next: Tensor, k: int, full: bool, selection: Selection | None
+    ) -> Rows:
         n, Z, _ = act_next.shape
         K = model.next_nb.k
         eps = torch.empty((n, K), dtype=act_next.dtype, device=act_next.device)
@@ -113,7 +120,7 @@ class Stochastic:
             eps[b] = draw_softmax(model, act_next, b).mean(1)
         terminal = torch.nonzero(model.terminal).squeeze(1)
         eps.index_fill_(0, terminal, 0.0)  # transition_rows
-        vals, pos, mass = renormalised_top(eps, k)
+        vals, pos, mass = renormalised_top(eps, k, selection)
         vals.index_fill_(0, terminal, 0.0)
         return Rows(vals, pos, _kept_columns(model, pos, k), eps if full else None, mass)
 
