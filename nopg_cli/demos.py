@@ -118,6 +118,18 @@ class Demos:
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             yield slice(a, b)
 
+    def locate(self, row: int) -> tuple[str | None, int]:
+        """The file transition ``row`` came from and its index there (merged demos record
+        each part's length); (None, row) where that is unknown."""
+        if len(self.files) == 1:
+            return self.files[0], row
+        parts = self.metadata.get("merged_from") or []
+        ends = np.cumsum([int(p.get("n", 0)) for p in parts])
+        if len(parts) != len(self.files) or not len(ends) or ends[-1] != self.n:
+            return None, row
+        i = int(np.searchsorted(ends, row, side="right"))
+        return self.files[i], row - (int(ends[i - 1]) if i else 0)
+
     @property
     def n_episodes(self) -> int:
         return sum(1 for _ in self.episode_slices())
@@ -484,5 +496,5 @@ def merge_demos(parts: Sequence[Demos]) -> Demos:
     merged = {k: np.concatenate([getattr(p, k) for p in parts]) for k in ARRAY_FIELDS}
     merged["episode"] = np.concatenate(episodes)
     meta = dict(first.metadata)
-    meta["merged_from"] = [dict(p.metadata, file=p.files[0]) for p in parts]
+    meta["merged_from"] = [dict(p.metadata, file=p.files[0], n=p.n) for p in parts]
     return Demos(**merged, metadata=meta, files=tuple(f for p in parts for f in p.files))

@@ -266,10 +266,11 @@ def _check_fits_task(demos: Demos, task: Task) -> None:
     outside = (A < task_low - slack) | (A > task_high + slack)
     if outside.any():
         row, dim = (int(x) for x in np.argwhere(outside)[0])
+        where, local = demos.locate(row)
         raise NopgError(
-            f"action {A[row, dim]:.6g} at transition {row} lies outside task {task.name}'s "
+            f"action {A[row, dim]:.6g} at transition {local} lies outside task {task.name}'s "
             f"bounds [{task_low[dim]:g}, {task_high[dim]:g}]: not a recording of this task",
-            demos.files[0] if len(demos.files) == 1 else None,
+            where,
         )
     obs_dim = task.spaces()[0].shape[0]
     if S.shape[1] != obs_dim:

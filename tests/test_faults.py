@@ -263,6 +263,22 @@ def test_extreme_data_are_refused(cli, tmp_path, field, value, words):
     assert not (tmp_path / "p.pt").exists()
 
 
+def test_an_action_outside_the_bounds_names_its_file_among_several(cli, tmp_path):
+    """Two files fitted together, the bad action in the second: the error names that file
+    and the transition's index in it, not in the merged data."""
+    d = synthetic_demos()
+    good = tmp_path / "good.npz"
+    np.savez(good, **d.arrays(), metadata=np.array(json.dumps(d.metadata)))
+    arrays = d.arrays()
+    arrays["actions"] = arrays["actions"].copy()
+    arrays["actions"][2, 0] = 3.0
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays, metadata=np.array(json.dumps(d.metadata)))
+    r = cli("fit", good, bad, "--out", tmp_path / "p.pt", "--iterations", "1", "--quiet")
+    one_line_error(r, str(bad), "at transition 2 ", "outside")
+    assert str(good) not in r.stderr
+
+
 @pytest.mark.parametrize("bandwidth", ["1e-300", "1e300"])
 def test_extreme_bandwidths_never_crash_or_save_nan(cli, fitted, tmp_path, bandwidth):
     out = tmp_path / "p.pt"
