@@ -17,14 +17,15 @@ from nopg_cli.nopg.bandwidth import action_widening, cross_validate, silverman
 from nopg_cli.nopg.kernels import epsilon, log_gauss
 from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import (
+    Model,
     build_model,
+    deterministic_rows,
     evaluate,
     initial_weights,
-    sparse_rows,
     transition_rows,
 )
 from nopg_cli.nopg.solve import transition_matrix
-from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k, top_k
+from nopg_cli.nopg.sparse import choose_k, mean_kl_per_k, renormalised_top
 from nopg_cli.nopg.variants import VARIANTS
 from nopg_cli.policy import make_policy
 
@@ -51,20 +52,45 @@ def gauss_pdf(x, y, h):
     return out
 
 
-def naive_nopg(S, A, R, S2, T, mu0, h_s, h_a, gamma, policy_np):
-    """Thesis equations 34, 47, 50, 38, 43 with plain loops and dense inverses."""
+def top_k(eps: torch.Tensor, idx: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reference: each row's k largest weights renormalised (m, k), and their sample
+    indices (m, k); eps, idx: (m, K). Differentiable in ``eps``."""
+    vals, pos, _ = renormalised_top(eps, k)
+    return vals, torch.gather(idx, 1, pos)
+
+
+def reference_rows(model: Model, act_next: torch.Tensor, k: int):
+    """Reference: P̂'s kept entries (n, k) and sample indices (n, k) with their autograd
+    graph (the thesis' rows; ``evaluate`` builds them without one and takes the gradient in
+    closed form). act_next: (n, Z, dA)."""
+    if act_next.shape[1] == 1:
+        vals, pos = deterministic_rows(model, act_next, k)
+        cols = torch.gather(model.next_nb.idx, 1, pos)
+    else:
+        vals, cols = top_k(transition_rows(model, act_next), model.next_nb.idx, k)
+    # Multiplying terminal rows by 0 (rather than zeroing the full rows first) keeps top_k's
+    # division by a clamped zero sum out of the backward pass.
+    return vals * (~model.terminal).to(vals.dtype).unsqueeze(1), cols
+
+
+def naive_nopg(S, A, R, S2, T, mu0, h_s, h_a, gamma, act_next, act0):
+    """Thesis equations 34/46, 47, 50, 38, 43 with plain loops and dense inverses;
+    act_next (n, Z, dA), act0 (N0, Z, dA): the policy's actions (Z draws for NOPG-S, whose
+    ε is the mean of the draws' normalised kernels, Eq. 46)."""
     n = len(S)
 
-    def eps(s):
-        a = policy_np(s)
-        w = np.array([gauss_pdf(s, S[j], h_s) * gauss_pdf(a, A[j], h_a) for j in range(n)])
-        return w / w.sum()
+    def eps(s, acts):
+        rows = []
+        for a in acts:
+            w = np.array([gauss_pdf(s, S[j], h_s) * gauss_pdf(a, A[j], h_a) for j in range(n)])
+            rows.append(w / w.sum())
+        return np.mean(rows, axis=0)
 
     P = np.zeros((n, n))
     for i in range(n):
         if not T[i]:
-            P[i] = eps(S2[i])
-    eps0 = np.mean([eps(s) for s in mu0], axis=0)
+            P[i] = eps(S2[i], act_next[i])
+    eps0 = np.mean([eps(s, a) for s, a in zip(mu0, act0, strict=True)], axis=0)
     lam = np.eye(n) - gamma * P
     q = np.linalg.inv(lam) @ R
     mu = np.linalg.inv(lam).T @ eps0
@@ -110,18 +136,21 @@ def test_sparse_model_equals_dense_loop(variant):
     net = make_policy(variant, S, np.array([-1.0]), np.array([1.0]), seed=3)
     n = len(S)
     model = setup_model(S, A, R, S2, T, mu0, h_s, h_a, gamma, K=n)
+    gen = torch.Generator().manual_seed(2)
+    z = 4 if variant == "s" else 1  # NOPG-S: its own Z draws, not the mean action
+    eta = torch.randn((n, z, 1), generator=gen, dtype=F64) if variant == "s" else None
+    eta0 = torch.randn((len(mu0), z, 1), generator=gen, dtype=F64) if variant == "s" else None
     with torch.no_grad():
-        act_next = net.draws(torch.as_tensor(S2), None)
-        act0 = net.draws(torch.as_tensor(mu0), None)
+        act_next = net.draws(torch.as_tensor(S2), eta)
+        act0 = net.draws(torch.as_tensor(mu0), eta0)
         ev = evaluate(model, VARIANTS[variant], act_next, act0, k=n)
-        vals, cols = sparse_rows(model, act_next, n)  # the path evaluate takes
-    P = transition_matrix(vals.numpy(), cols.numpy(), n).toarray()
-
-    def pol(s):
-        with torch.no_grad():
-            return net(torch.as_tensor(s).unsqueeze(0))[0].numpy()
-
-    P_ref, q_ref, mu_ref, J_ref = naive_nopg(S, A, R, S2, T, mu0, h_s, h_a, gamma, pol)
+        rows = VARIANTS[variant].rows(model, act_next, n, False, None)  # evaluate's own rows
+    P = transition_matrix(rows.vals.numpy(), rows.cols.numpy(), n).toarray()
+    P_ref, q_ref, mu_ref, J_ref = naive_nopg(
+        S, A, R, S2, T, mu0, h_s, h_a, gamma, act_next.numpy(), act0.numpy()
+    )
+    if variant == "s":  # the draws differ, so Eq. 46's mean is not one draw's row
+        assert not np.allclose(act_next[:, 0].numpy(), act_next[:, 1].numpy())
     np.testing.assert_allclose(P, P_ref, atol=1e-8, rtol=0)
     np.testing.assert_allclose(ev.q, q_ref, atol=1e-8, rtol=1e-8)
     np.testing.assert_allclose(ev.mu, mu_ref, atol=1e-8, rtol=1e-8)
@@ -215,7 +244,7 @@ def test_deterministic_fast_path_equals_top_k_of_full_rows(k):
     with torch.no_grad():
         act_next = net.draws(torch.as_tensor(S2), None)
     gains = act_next.clone().requires_grad_(True)
-    fast_vals, fast_cols = sparse_rows(model, gains, k)
+    fast_vals, fast_cols = reference_rows(model, gains, k)
     ref_vals, ref_cols = top_k(transition_rows(model, act_next), model.next_nb.idx, k)
     ref_vals = ref_vals * (~model.terminal).to(F64).unsqueeze(1)
     dense_fast = torch.zeros(model.n, model.n, dtype=F64).scatter_add(1, fast_cols, fast_vals)
@@ -247,7 +276,7 @@ def test_closed_form_gradient_equals_autograd_through_rows(variant, dtype, da):
     ev = evaluate(model, VARIANTS[variant], net.draws(next_s, eta_next), net.draws(mu0_s, eta0), k)
     fast = torch.autograd.grad(ev.surrogate, params)
     # Reference: the same surrogate with the rows in the autograd graph.
-    vals, cols = sparse_rows(model, net.draws(next_s, eta_next).to(dtype), k)
+    vals, cols = reference_rows(model, net.draws(next_s, eta_next).to(dtype), k)
     eps0 = initial_weights(model, net.draws(mu0_s, eta0).to(dtype))
     q, mu = (torch.as_tensor(x, dtype=dtype) for x in (ev.q, ev.mu))
     ref_value = eps0 @ q + model.gamma * (mu.unsqueeze(1) * vals * q[cols]).sum()

@@ -28,7 +28,7 @@ from torch import Tensor
 from nopg_cli.nopg.kernels import action_logits, epsilon, log_epsilon, log_gauss
 from nopg_cli.nopg.neighbours import Neighbours, truncation_bound
 from nopg_cli.nopg.solve import Solver, SolveStats, make_solver, transition_matrix
-from nopg_cli.nopg.sparse import Selection, top_k, top_positions
+from nopg_cli.nopg.sparse import Selection, top_positions
 from nopg_cli.nopg.support import (
     Support,
     conditional,
@@ -322,23 +322,6 @@ def stochastic_pull(
         g = Y[..., dA + 1 :] - Y[..., dA : dA + 1] * Y[..., :dA]  # Σ_j s c (a_j − ā_z)
         out[b] = model.gamma * weight[b] * g / (model.h_a * model.h_a)
     return out
-
-
-def sparse_rows(model: Model, act_next: Tensor, k: int) -> tuple[Tensor, Tensor]:
-    """P̂'s kept entries: values (n, k) — each non-terminal row's top k renormalised to sum
-    to 1, terminal rows 0 — and their sample indices (n, k). act_next: (n, Z, dA).
-
-    The thesis' rows with their autograd graph. ``evaluate`` builds the same rows without
-    one and takes their gradient in closed form; the tests check it against this.
-    """
-    if act_next.shape[1] == 1:
-        vals, pos = deterministic_rows(model, act_next, k)
-        cols = torch.gather(model.next_nb.idx, 1, pos)
-    else:
-        vals, cols = top_k(transition_rows(model, act_next), model.next_nb.idx, k)
-    # Terminal rows: multiplying by 0 (rather than zeroing the full rows first) also keeps
-    # top_k's division by a clamped zero sum out of the backward pass (else NaN gradients).
-    return vals * (~model.terminal).to(vals.dtype).unsqueeze(1), cols
 
 
 @dataclass(frozen=True)

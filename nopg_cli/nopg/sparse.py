@@ -86,16 +86,6 @@ def renormalised_top(
     return kept / mass.clamp_min(torch.finfo(kept.dtype).tiny).unsqueeze(1), pos, mass
 
 
-def top_k(eps: Tensor, idx: Tensor, k: int) -> tuple[Tensor, Tensor]:
-    """Keep the ``k`` largest weights of each row and renormalise them to sum to 1.
-
-    eps: (m, K) row weights; idx: (m, K) their sample indices. Returns values (m, k) and
-    column indices (m, k). Differentiable in ``eps`` (the selection itself is not).
-    """
-    vals, pos, _ = renormalised_top(eps, k)
-    return vals, torch.gather(idx, 1, pos)
-
-
 def mean_kl_per_k(eps: Tensor) -> Tensor:
     """Mean over rows of KL(P̂ᵢ^sparse(k) ‖ P̂ᵢ) for every k = 1..K, shape (K,).
 
