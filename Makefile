@@ -43,11 +43,17 @@ demo: install
 
 # The thesis' experiments (benchmarks/results/*.md + PNGs, stitched into
 # benchmarks/RESULTS.md): three hours or so on 2 cores (trust.py alone about one). bench-quick
-# is the smoke run. trust.py and peers.py spread their cells over a process pool, or over Ray
-# with --backend ray (RAY_ADDRESS=... sends them to an existing cluster).
-BENCHES := lqr_gradient pendulum_grid random_data mountaincar trust speed whole_fit solvers
+# is the smoke run. The cell benchmarks (experiment x size x seed) run on a local Ray with
+# this machine's cores (BACKEND=pool: a process pool; RAY_ADDRESS=...: an existing cluster);
+# SEEDS=10 gives the thesis' trial count. The timing benchmarks run alone, one at a time.
+BACKEND ?= ray
+SEEDS ?=
+CELL_BENCHES := pendulum_grid random_data mountaincar trust
+SOLO_BENCHES := lqr_gradient speed whole_fit solvers
 bench: install
-	for b in $(BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b || exit 1; done
+	for b in $(CELL_BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b \
+		--backend $(BACKEND) $(if $(SEEDS),--seeds $(SEEDS)) || exit 1; done
+	for b in $(SOLO_BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b || exit 1; done
 	$(PY) -m benchmarks.speed --variant s --sizes 1000 3000 10000 30000 100000 \
 		--out benchmarks/results/speed_s.md
 	$(PY) -m benchmarks.results

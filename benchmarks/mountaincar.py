@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from benchmarks.baselines import behaviour_cloning
+from benchmarks.cells import add_cell_arguments, run_cells
 from benchmarks.common import (
     RESULTS,
     figure,
@@ -344,13 +345,26 @@ def report(
     )
 
 
+def run_cell(cell: tuple[int, int, int, int]) -> Run:
+    """``run_one`` for a (demo count, seed, updates, eval episodes) cell, one torch thread."""
+    torch.set_num_threads(1)
+    return run_one(*cell)
+
+
 def collect(
-    counts: list[int], seeds: range, iterations: int, eval_episodes: int
+    counts: list[int],
+    seeds: range,
+    iterations: int,
+    eval_episodes: int,
+    jobs: int = 1,
+    backend: str | None = None,
 ) -> dict[int, list[Run]]:
-    """Every (demo count, seed) run, logged to stderr as it finishes."""
+    """Every (demo count, seed) run as a cell of ``benchmarks.cells``, logged to stderr."""
+    cells = [(c, s, iterations, eval_episodes) for c in counts for s in seeds]
+    done = dict(zip(cells, run_cells(run_cell, cells, jobs, backend), strict=True))
     runs: dict[int, list[Run]] = {}
     for count in counts:
-        runs[count] = [run_one(count, s, iterations, eval_episodes) for s in seeds]
+        runs[count] = [done[(count, s, iterations, eval_episodes)] for s in seeds]
         stats = [{k: round(v, 2) for k, v in r.stats.items()} for r in runs[count]]
         print(f"{count} demos: {stats}", file=sys.stderr, flush=True)
     return runs
@@ -406,6 +420,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         default=None,
         help="directory for mountaincar_*.png (default: that of --out, benchmarks/results)",
     )
+    add_cell_arguments(p)
     return p.parse_args(argv)
 
 
@@ -429,10 +444,15 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)  # the numbers are for one thread; the machine is shared
     start, commit = time.perf_counter(), git_head()
     seeds, iterations, eval_episodes = settings(args)
-    runs = collect(demo_counts(args), seeds, iterations, eval_episodes)
+    runs = collect(demo_counts(args), seeds, iterations, eval_episodes, args.jobs, args.backend)
     # The header's commit is read at the end; nopg_cli may be committed to meanwhile, and the
     # code that ran is the one imported at the start.
-    render(args, runs, f"Whole run: {time.perf_counter() - start:.0f} s, from commit {commit}.")
+    render(
+        args,
+        runs,
+        f"Whole run: {time.perf_counter() - start:.0f} s, {args.jobs} cell(s) at once, "
+        f"from commit {commit}.",
+    )
 
 
 if __name__ == "__main__":

@@ -5,9 +5,12 @@ For each grid size and seed: record one transition per grid point (``record pend
 variant, seed and, in quick mode, the iterations changed) and behaviour cloning (the same
 network fitted to the grid's actions), then one 500-step rollout from the bottom at rest
 (NOPG-S: its mean action). Reports the return's mean and 95% t-interval over seeds next to
-the thesis' numbers (10 trials there), and a plot of return against grid size.
+the thesis' numbers (10 trials there), and a plot of return against grid size. Each
+(method, grid, seed) is a cell of ``benchmarks.cells``: ``--jobs`` at once in a process pool,
+or on Ray (``--backend ray``, ``$RAY_ADDRESS``), with the same results.
 
-    python -m benchmarks.pendulum_grid [--quick] [--variants d,s] [--seeds N] [--out FILE]
+    python -m benchmarks.pendulum_grid [--quick] [--variants d,s] [--seeds N] [--jobs J]
+        [--backend pool|ray] [--out FILE]
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import numpy as np
 import torch
 
 from benchmarks.baselines import behaviour_cloning
+from benchmarks.cells import add_cell_arguments, run_cells
 from benchmarks.common import RESULTS, figure, fmt_ci, mean_ci, record, table, write_report
 from nopg_cli.evaluate import policy_actions, rollout
 from nopg_cli.fit import FitConfig, run_fit
@@ -49,10 +53,17 @@ def run_one(shape: tuple[int, ...], variant: str, seed: int, iterations: int | N
         if iterations is not None:
             cfg = replace(cfg, iterations=iterations)
         pf, _ = run_fit(demos, task, cfg, progress=False)
-        net, k = pf.net, pf.metadata.k
+        net, k = pf.net, pf.metadata.k or 0
     fit_s = time.perf_counter() - t0
     (episode,) = rollout(task, policy_actions(net), 1)
     return episode.ret, fit_s, k
+
+
+def run_cell(cell: tuple) -> tuple[float, float, int]:
+    """``run_one`` for a (shape, variant, seed, iterations, torch threads) cell."""
+    shape, variant, seed, iterations, threads = cell
+    torch.set_num_threads(threads)
+    return run_one(shape, variant, seed, iterations)
 
 
 def plot(results: dict[str, dict[int, list[float]]], path: Path) -> None:
@@ -84,19 +95,25 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--quick", action="store_true", help="10x10x2 only, 1 seed, 50 updates")
     p.add_argument("--variants", default="d,s,bc", help="comma-separated: d, s, bc")
     p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default 5; quick 1)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per cell (default 1)")
+    add_cell_arguments(p)
     p.add_argument("--out", type=Path, default=RESULTS / "pendulum_grid.md")
     p.add_argument("--plots", type=Path, default=None, help="PNG folder (default: --out's)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     seeds = range(args.seeds or (1 if args.quick else 5))
     iterations = QUICK_ITERATIONS if args.quick else None
-    rows, results = [], {}
-    for variant in args.variants.split(","):
+    grids = QUICK_GRIDS if args.quick else FULL_GRIDS
+    variants = args.variants.split(",")
+    cells = [(g, v, s, iterations, args.threads) for v in variants for g in grids for s in seeds]
+    done = dict(zip(cells, run_cells(run_cell, cells, args.jobs, args.backend), strict=True))
+    rows: list[list[object]] = []
+    results: dict[str, dict[int, list[float]]] = {}
+    for variant in variants:
         results[variant] = {}
-        for shape in QUICK_GRIDS if args.quick else FULL_GRIDS:
+        for shape in grids:
             returns, fit_s, ks = zip(
-                *(run_one(shape, variant, s, iterations) for s in seeds), strict=True
+                *(done[(shape, variant, s, iterations, args.threads)] for s in seeds), strict=True
             )
             n = int(np.prod(shape))
             results[variant][n] = list(returns)
@@ -127,7 +144,8 @@ def main(argv: list[str] | None = None) -> None:
         "return of one 500-step rollout from the bottom at rest (Pendulum-v1 reward; NOPG-S "
         "acts with its mean). Behaviour cloning: the same network, MSE on the grid's actions "
         "(2000 full-batch Adam steps). ▼: mean below the thesis' (10 trials there). Fit time "
-        "includes bandwidth CV and neighbour search, 1 torch thread.\n\n"
+        f"includes bandwidth CV and neighbour search, {args.threads} torch thread(s) per cell, "
+        f"{args.jobs} cell(s) at once.\n\n"
         + table(header, rows)
         + f"\n\n![return against grid size]({png.name})\n"
     )

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from benchmarks.baselines import behaviour_cloning
+from benchmarks.cells import add_cell_arguments, run_cells
 from benchmarks.common import RESULTS, figure, fmt_ci, mean_ci, record, table, write_report
 from nopg_cli.evaluate import policy_actions, rollout
 from nopg_cli.fit import FitConfig, run_fit
@@ -199,6 +200,14 @@ def run_cell(task: Task, method: str, n: int, seed: int, iterations: int | None)
     )
 
 
+def run_job(job: tuple) -> Cell:
+    """``run_cell`` for a (task name, method, n, seed, iterations) job of ``run_cells``, on
+    one torch thread."""
+    name, method, n, seed, iterations = job
+    torch.set_num_threads(1)
+    return run_cell(get_task(name), method, n, seed, iterations)
+
+
 def per_seed(cells: list[Cell]) -> np.ndarray:
     """(seeds,) the mean metric over each seed's evaluation episodes: CIs are over seeds."""
     return np.array([np.mean(c.values) for c in cells])
@@ -312,14 +321,15 @@ def run_task(args: argparse.Namespace, name: str) -> None:
     out = args.out or RESULTS / f"random_{name}.md"
     results: dict[tuple[str, int], list[Cell]] = {}
     t_task = time.perf_counter()
+    jobs = [(name, m, n, s, iterations) for m, ns in sizes.items() for n in ns for s in seeds]
+    done = dict(zip(jobs, run_cells(run_job, jobs, args.jobs, args.backend), strict=True))
     for method, ns in sizes.items():
         for n in ns:
-            cells = [run_cell(task, method, n, s, iterations) for s in seeds]
+            cells = [done[(name, method, n, s, iterations)] for s in seeds]
             results[method, n] = cells
             print(
                 f"{name} {LABELS[method]} n={n}: {[round(float(v), 1) for v in per_seed(cells)]}"
-                f" fit s {[round(c.fit_s, 1) for c in cells]}"
-                f" ({time.perf_counter() - t_task:.0f} s so far)",
+                f" fit s {[round(c.fit_s, 1) for c in cells]}",
                 file=sys.stderr,
             )
     total_s = time.perf_counter() - t_task
@@ -363,11 +373,11 @@ def run_task(args: argparse.Namespace, name: str) -> None:
         f"actions. Evaluation: the policy's mean action, {episodes}; the headline number "
         f"is each seed's mean over its episodes, then mean ± 95% t-interval over seeds. "
         f"'solved' counts {solved}. 'fit s' is wall time of one fit on one torch thread "
-        f"(including bandwidth CV and neighbour search for NOPG), on 2 cores shared with "
-        f"other jobs. 'Ĵ (model)' is the fitted model's estimate of the discounted return "
-        f"(γ = {task.gamma}) from μ₀, 'discounted return' the rollouts' actual one, 'at "
-        f"bound' the share of rollout actions within 1% of the task's action bounds. Whole run: "
-        f"{total_s / 60:.1f} min.",
+        f"(including bandwidth CV and neighbour search for NOPG), {args.jobs} cell(s) at once "
+        f"on {os.cpu_count()} cores. 'Ĵ (model)' is the fitted model's estimate of the "
+        f"discounted return (γ = {task.gamma}) from μ₀, 'discounted return' the rollouts' "
+        f"actual one, 'at bound' the share of rollout actions within 1% of the task's "
+        f"action bounds. Whole run: {total_s / 60:.1f} min.",
         table(header, rows),
         sweep.note if marked else "",
         "Fits that stopped early (the last finite policy was kept):\n\n" + "\n".join(stops)
@@ -402,6 +412,7 @@ def main(argv: list[str] | None = None) -> None:
         help="report, one task only (default: benchmarks/results/random_<task>.md)",
     )
     p.add_argument("--plots", type=Path, default=RESULTS, help="PNGs: random_<task>.png")
+    add_cell_arguments(p)
     args = p.parse_args(argv)
     if args.methods and not set(args.methods.split(",")) <= set(METHODS):
         p.error(f"--methods takes a subset of {','.join(METHODS)}")

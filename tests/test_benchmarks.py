@@ -115,6 +115,22 @@ def test_trust_quick_on_ray_equals_the_process_pool(tmp_path, monkeypatch):
     assert len(tables["pool"]) >= 4 and tables["ray"] == tables["pool"]
 
 
+def test_pendulum_grid_quick_on_ray_equals_a_serial_run(tmp_path, monkeypatch):
+    """The grid benchmark's cells: one job in a pool (serial) and a local Ray with two give
+    the same returns and k (the fit-seconds column aside)."""
+    from benchmarks import pendulum_grid
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    tables = {}
+    for backend, jobs in (("pool", "1"), ("ray", "2")):
+        out = tmp_path / f"{backend}.md"
+        pendulum_grid.main(["--quick", "--variants", "d,bc", "--seeds", "2", "--jobs", jobs,
+                            "--backend", backend, "--out", str(out)])  # fmt: skip
+        rows = [line.split(" | ") for line in out.read_text().splitlines() if line.startswith("| ")]
+        tables[backend] = [row[:6] + row[7:] for row in rows]  # column 7: fit seconds
+    assert len(tables["pool"]) == 3 and tables["ray"] == tables["pool"]
+
+
 def test_run_cells_keeps_the_cells_order_on_every_backend():
     import posixpath
 
