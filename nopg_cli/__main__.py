@@ -40,16 +40,23 @@ def _exit_now(code: object) -> None:
     imports of torch's stack) ended killed by SIGINT (status −2) in 7 of 12 tries, although
     the command had caught the signal, said so and chosen 130; where in the shutdown the
     SIGINT comes from is not pinned down. Every file is complete by now (atomic renames),
-    so skipping the exit handlers loses nothing; stdout and stderr are flushed first."""
-    sys.stdout.flush()
-    sys.stderr.flush()
+    so skipping the exit handlers loses nothing; stdout and stderr are flushed first (a
+    reader that has gone, ``nopg … | head``, must not turn the exit into a traceback)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
     if code is None:
         status = 0
     elif isinstance(code, int):
         status = code
     else:
-        sys.stderr.write(f"{code}\n")
-        sys.stderr.flush()
+        try:
+            sys.stderr.write(f"{code}\n")
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
         status = 1
     os._exit(status)
 

@@ -290,7 +290,7 @@ def model_preview(pf: PolicyFile) -> EvalSummary:
     decisions taken where the demonstrations do not support them (``support_off_data``;
     older files: the joint-density ``thin_mass`` with the fit's widened bandwidths)."""
     m = pf.model
-    out = EvalSummary(j_hat=_j_hat(pf.metadata), gamma=float(pf.metadata.gamma or float("nan")))
+    out = EvalSummary(j_hat=_j_hat(pf.metadata), gamma=_gamma(pf.metadata))
     off = support_off_data(pf)
     if off is not None:
         out.thin_mass = off
@@ -310,6 +310,10 @@ OVERRATE_TOLERANCE = 0.15  # of the span between the worst and the best return t
 
 def _j_hat(meta: PolicyMetadata) -> float:
     return float("nan") if meta.j_hat is None else float(meta.j_hat)
+
+
+def _gamma(meta: PolicyMetadata) -> float:
+    return float("nan") if meta.gamma is None else float(meta.gamma)
 
 
 def overrated_by(meta: PolicyMetadata, disc_mean: float, disc_half: float) -> float | None:
@@ -350,7 +354,7 @@ def build_eval_data(
     paths = [plane.from_obs(e.observations) for e in eps] if plane is not None else []
     summary = model_preview(pf)
     if eps:
-        gamma = float(pf.metadata.gamma or float("nan"))
+        gamma = _gamma(pf.metadata)
         returns = np.array([e.ret for e in eps])
         mean, half = mean_ci95(returns)
         flags = [e.success for e in eps if e.success is not None]

@@ -128,11 +128,18 @@ def _object(x: Any) -> bool:
 
 
 def _gamma(x: Any) -> bool:
-    return _number(x) and 0 < x < 1
+    return _number(x) and 0 <= x < 1  # FitConfig's range: γ = 0 is a one-step fit
 
 
 def _numbers_by_name(x: Any) -> bool:
     return isinstance(x, dict) and all(_number(v) for v in x.values())
+
+
+def _floats_by_name(x: Any) -> bool:
+    """Numbers that may be NaN or ±inf (a diagnostic a model could not evaluate)."""
+    return isinstance(x, dict) and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in x.values()
+    )
 
 
 SUPPORT_CHECKS: dict[str, Callable[[Any], bool]] = {
@@ -144,7 +151,7 @@ SUPPORT_CHECKS: dict[str, Callable[[Any], bool]] = {
     "log_tau_start": _number,
     "top_value": _maybe(_number),
     "off_data": _maybe(_number),
-    "j_hat_state_bandwidth": _maybe(_numbers_by_name),
+    "j_hat_state_bandwidth": _maybe(_floats_by_name),
 }
 
 

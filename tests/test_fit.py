@@ -279,6 +279,20 @@ def test_cli_fit_warns_when_data_cannot_rank_policies(tmp_path, cli):
     assert not any("nothing to learn" in w for w in load_policy(out2).metadata.warnings)
 
 
+def test_a_one_step_fit_can_be_evaluated_and_exported(tmp_path, cli):
+    """--gamma 0 is in fit's range, so the policy it writes must load everywhere."""
+    demo, out = tmp_path / "d.npz", tmp_path / "p.pt"
+    r = cli("record", "mountaincar", "--source", "random", "--samples", "200", "--out", demo)
+    assert r.exit_code == 0, r.stderr
+    r = cli("fit", demo, "--gamma", "0", "--iterations", "2", "--out", out, "--quiet")
+    assert r.exit_code == 0, r.stderr
+    assert load_policy(out).metadata.gamma == 0.0
+    r = cli("eval", out, "--episodes", "1", "--horizon", "10")
+    assert r.exit_code == 0 and "γ=0)" in r.stdout, r.output
+    r = cli("export", out, "--out", tmp_path / "p.ts.pt")
+    assert r.exit_code == 0, r.output
+
+
 def test_cli_fit_refuses_mixed_tasks(tmp_path, cli):
     a, b = tmp_path / "a.npz", tmp_path / "b.npz"
     assert (

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import pytest
 from hypothesis import given
@@ -91,3 +92,18 @@ def test_any_json_value_is_accepted_as_typed_or_refused(key, value):
         assert all(value[k] == v for k, v in dataclasses.asdict(got).items() if k in value)
     else:
         assert got == value
+
+
+def test_what_fit_may_write_loads_back():
+    """γ = 0 (FitConfig allows it) and a bandwidth-sensitivity Ĵ the model could not
+    evaluate (NaN) are what a fit can write: both load."""
+    meta = PolicyMetadata.from_dict(
+        {
+            **MINIMAL,
+            "gamma": 0.0,
+            "support": {"h": [0.1], "log_tau": -1.0, "width": 1.0, "pessimism": 1.0,
+                        "halt_value": -5.0, "j_hat_state_bandwidth": {"0.7": float("nan")}},
+        }
+    )  # fmt: skip
+    assert meta.gamma == 0.0 and meta.support is not None
+    assert math.isnan(meta.support.j_hat_state_bandwidth["0.7"])

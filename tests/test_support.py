@@ -195,13 +195,18 @@ def test_halt_value_is_the_worst_outcome():
     assert halt_value(both, np.r_[cut, ended], two, 0.5, can_end=False) == pytest.approx(-1.75)
 
 
+@pytest.mark.parametrize("precision", [(torch.float64, 20, 1e-12), (torch.float32, 7, 1e-5)])
 @pytest.mark.parametrize("variant", ["d", "s"])
-def test_row_blocks_do_not_change_the_evaluation(variant, monkeypatch):
+def test_row_blocks_do_not_change_the_evaluation(variant, precision, monkeypatch):
     """The rows, leak and NOPG-S pull computed in blocks of a few rows (as n = 10⁴ runs) give
-    the one-block result: values, q, μ and the policy gradient."""
+    the one-block result: values, q, μ and the policy gradient; also in float32 (rows
+    shifted by their largest log ψ, ``next_shift``) with k < K kept entries."""
     from nopg_cli.nopg import objective
 
+    dtype, k, tol = precision
     data, model, net = pessimistic_setup(variant, n=20, da=2, seed=4)
+    model = model.to(None, dtype)
+    assert (model.next_shift is not None) == (dtype == torch.float32)
     S2, mu0 = torch.as_tensor(data[3]), torch.as_tensor(data[5])
     gen = torch.Generator().manual_seed(1)
     z = 5 if variant == "s" else 1
@@ -209,16 +214,16 @@ def test_row_blocks_do_not_change_the_evaluation(variant, monkeypatch):
     eta0 = torch.randn((len(mu0), z, 2), generator=gen, dtype=F64) if variant == "s" else None
 
     def run():
-        ev = evaluate(model, VARIANTS[variant], net.draws(S2, eta), net.draws(mu0, eta0), 20)
+        ev = evaluate(model, VARIANTS[variant], net.draws(S2, eta), net.draws(mu0, eta0), k)
         return ev, torch.autograd.grad(ev.surrogate, list(net.parameters()))
 
     one, g_one = run()
     monkeypatch.setattr(objective, "CHUNK_ELEMENTS", 3 * z * 20)  # blocks of 3 rows
     assert len(objective.row_blocks(20, z * 20)) == 7
     blocks, g_blocks = run()
-    assert blocks.j_hat == pytest.approx(one.j_hat, rel=1e-12)
-    np.testing.assert_allclose(blocks.q, one.q, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(blocks.mu, one.mu, rtol=1e-12, atol=1e-12)
+    assert blocks.j_hat == pytest.approx(one.j_hat, rel=tol)
+    np.testing.assert_allclose(blocks.q, one.q, rtol=tol, atol=tol)
+    np.testing.assert_allclose(blocks.mu, one.mu, rtol=tol, atol=tol)
     assert any(float(g.abs().max()) > 0 for g in g_one)
     for a, b in zip(g_blocks, g_one, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(a, b, rtol=100 * tol, atol=tol * float(b.abs().max()))
