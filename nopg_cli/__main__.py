@@ -21,13 +21,11 @@ def _early(signum: int, frame: FrameType | None) -> None:
 def run() -> None:
     signal.signal(signal.SIGINT, _early)
     signal.signal(signal.SIGTERM, _early)
-    from nopg_cli.cli import main
-
-    signal.signal(signal.SIGINT, signal.default_int_handler)
     from nopg_cli import cli
 
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        main()
+        cli.main()
     except SystemExit as e:
         if cli.INTERRUPTS:
             _exit_now(e.code)

@@ -10,11 +10,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from typing import Any
-
-# Fields ``eval`` needs beyond the network (``load_policy`` asks for them with the model).
-EVAL_FIELDS = ("task", "variant", "obs_dim", "act_dim", "action_low", "action_high", "gamma")
 
 
 @dataclass
@@ -86,7 +83,7 @@ class PolicyMetadata:
         for key, value in values.items():
             if not CHECKS[key](value):
                 raise ValueError(f"metadata {key!r} is {str(value)[:40]!r}")
-        missing = [f.name for f in fields(cls) if f.name in REQUIRED and f.name not in values]
+        missing = [k for k in REQUIRED if k not in values]
         if missing:
             raise KeyError(missing[0])
         if values.get("support") is not None:
@@ -94,7 +91,16 @@ class PolicyMetadata:
         return cls(**values)
 
 
-REQUIRED = ("task", "variant", "obs_dim", "act_dim", "action_low", "action_high")
+def _required(cls: type) -> tuple[str, ...]:
+    """A dataclass's fields without a default: what a file must hold to build it."""
+    return tuple(
+        f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING
+    )
+
+
+REQUIRED = _required(PolicyMetadata)  # the network's fields
+# Fields ``eval`` needs beyond the network (``load_policy`` asks for them with the model).
+EVAL_FIELDS = (*REQUIRED, "gamma")
 
 
 def _number(x: Any) -> bool:
@@ -156,10 +162,9 @@ SUPPORT_CHECKS: dict[str, Callable[[Any], bool]] = {
 
 
 def _support_ok(x: Any) -> bool:
-    required = ("h", "log_tau", "width", "pessimism", "halt_value")
     return (
         isinstance(x, dict)
-        and all(k in x for k in required)
+        and all(k in x for k in _required(SupportRecord))
         and all(SUPPORT_CHECKS[k](v) for k, v in x.items() if k in SUPPORT_CHECKS)
     )
 

@@ -51,9 +51,6 @@ class Selection:
         self.part: Tensor | None = None  # (m, K): dropped positions first, kept last
         self.k = 0
 
-    def reset(self) -> None:
-        self.part = None
-
     def top(self, scores: Tensor, k: int) -> Tensor:
         m, K = scores.shape
         part = self.part
