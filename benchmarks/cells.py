@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Hashable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -65,3 +65,10 @@ def run_cells(
     finally:
         if started:
             ray.shutdown()
+
+
+def results_by_cell(
+    fn: Callable[[Any], Any], cells: Sequence[Hashable], jobs: int, backend: str | None = None
+) -> dict[Any, Any]:
+    """``{cell: fn(cell)}`` for every cell, run as ``run_cells`` runs them (cells hashable)."""
+    return dict(zip(cells, run_cells(fn, cells, jobs, backend), strict=True))

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from benchmarks.baselines import behaviour_cloning
-from benchmarks.cells import add_cell_arguments, run_cells
+from benchmarks.cells import add_cell_arguments, results_by_cell
 from benchmarks.common import (
     RESULTS,
     figure,
@@ -361,7 +361,7 @@ def collect(
 ) -> dict[int, list[Run]]:
     """Every (demo count, seed) run as a cell of ``benchmarks.cells``, logged to stderr."""
     cells = [(c, s, iterations, eval_episodes) for c in counts for s in seeds]
-    done = dict(zip(cells, run_cells(run_cell, cells, jobs, backend), strict=True))
+    done = results_by_cell(run_cell, cells, jobs, backend)
     runs: dict[int, list[Run]] = {}
     for count in counts:
         runs[count] = [done[(count, s, iterations, eval_episodes)] for s in seeds]

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from benchmarks.baselines import behaviour_cloning
-from benchmarks.cells import add_cell_arguments, run_cells
+from benchmarks.cells import add_cell_arguments, results_by_cell
 from benchmarks.common import RESULTS, figure, fmt_ci, mean_ci, record, table, write_report
 from nopg_cli.evaluate import policy_actions, rollout
 from nopg_cli.fit import FitConfig, run_fit
@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> None:
     grids = QUICK_GRIDS if args.quick else FULL_GRIDS
     variants = args.variants.split(",")
     cells = [(g, v, s, iterations, args.threads) for v in variants for g in grids for s in seeds]
-    done = dict(zip(cells, run_cells(run_cell, cells, args.jobs, args.backend), strict=True))
+    done = results_by_cell(run_cell, cells, args.jobs, args.backend)
     rows: list[list[object]] = []
     results: dict[str, dict[int, list[float]]] = {}
     for variant in variants:

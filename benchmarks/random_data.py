@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from benchmarks.baselines import behaviour_cloning
-from benchmarks.cells import add_cell_arguments, run_cells
+from benchmarks.cells import add_cell_arguments, results_by_cell
 from benchmarks.common import RESULTS, figure, fmt_ci, mean_ci, record, table, write_report
 from nopg_cli.evaluate import policy_actions, rollout
 from nopg_cli.fit import FitConfig, run_fit
@@ -322,7 +322,7 @@ def run_task(args: argparse.Namespace, name: str) -> None:
     results: dict[tuple[str, int], list[Cell]] = {}
     t_task = time.perf_counter()
     jobs = [(name, m, n, s, iterations) for m, ns in sizes.items() for n in ns for s in seeds]
-    done = dict(zip(jobs, run_cells(run_job, jobs, args.jobs, args.backend), strict=True))
+    done = results_by_cell(run_job, jobs, args.jobs, args.backend)
     for method, ns in sizes.items():
         for n in ns:
             cells = [done[(name, method, n, s, iterations)] for s in seeds]
