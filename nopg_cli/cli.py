@@ -495,6 +495,14 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
     help="Discount factor  [default: the task's, from the thesis]",
 )
 @click.option(
+    "--model-step",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Environment steps fitted as one model transition (their mean action, discounted "
+    "reward sum, gamma**K); for fast control rates, where one step moves the state by far "
+    "less than a kernel bandwidth  [default: the task's, 20 for cartpole, else 1]",
+)
+@click.option(
     "--seed",
     type=SEED,
     default=0,

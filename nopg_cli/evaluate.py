@@ -282,7 +282,7 @@ def support_off_data(pf: PolicyFile, seed: int = 0) -> float | None:
     mu = np.clip(m["mu"].numpy(), 0.0, None) * live
     u = u_at(m["support_next_states"].numpy()).numpy() * live
     u0 = float(u_at(m["mu0_states"].numpy(), start=True).mean())
-    return off_data_share(u0, mu, u, float(meta.gamma))
+    return off_data_share(u0, mu, u, float(meta.gamma) ** meta.model_step)  # μ's own γ
 
 
 def model_preview(pf: PolicyFile) -> EvalSummary:

@@ -17,6 +17,7 @@ from tqdm import tqdm
 from nopg_cli import __version__
 from nopg_cli.demos import MAX_MAGNITUDE, MAX_REACH, Demos
 from nopg_cli.errors import NopgError
+from nopg_cli.model_step import coarsen
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_actions
 from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import Evaluation, Model, build_model, evaluate, row_bound
@@ -82,6 +83,8 @@ class FitConfig:
     solver: str = "auto"  # ``nopg.solve.SolverConfig.method``
     pessimism: float = 1.0  # β of ``nopg.support``: 0 is Eq. 34's model, 1 leaks fully
     support_bandwidth: tuple[float, ...] | None = None  # None: CV's action bandwidths
+    # Environment steps per model transition (``nopg_cli.model_step``); None: the task's.
+    model_step: int | None = None
     # The policy's start: "bc" clones the demonstrated actions first, so a pessimistic
     # model starts where the data support it (a random policy acts off keyboard-style
     # demonstrations nearly everywhere, where every row leaks and the gradient is 0); "auto":
@@ -118,6 +121,8 @@ class FitConfig:
             raise NopgError("restarts must be ≥ 1")
         if self.k is not None and self.k < 1:
             raise NopgError("k must be ≥ 1")
+        if self.model_step is not None and self.model_step < 1:
+            raise NopgError("model-step must be ≥ 1")
         if self.candidates < 1 or not 0 < self.kl_delta < math.inf:
             raise NopgError("candidates must be ≥ 1 and kl_delta a positive number")
         for name in (
@@ -162,16 +167,12 @@ def _per_dim(values: tuple[float, ...] | None, d: int, name: str) -> np.ndarray 
     return np.asarray(values, dtype=np.float64)
 
 
-def data_warnings(demos: Demos, gamma: float, task: Task | None = None) -> list[str]:
+def data_warnings(demos: Demos, gamma: float) -> list[str]:
     """What makes these data unable to rank policies, in words (empty if nothing does).
 
     With one reward value and no terminal transition, q = r/(1 − γ) for every sample, so
     Ĵ is the same for every policy and its gradient is 0: the fit keeps its initial policy
-    (e.g. mountaincar demonstrations that never reach the flag). And where the recorded
-    failures (episodes that end in a state the task counts as failed) come later than the
-    discount's horizon 1/(1 − γ), a failure weighs little in any return: random cart-pole
-    data fall after ≈ 330 steps at γ = 0.99 (100 steps), and every fitted policy is rated
-    at the 1/(1 − γ) ceiling whether or not it falls (benchmarks/results/trust.md).
+    (e.g. mountaincar demonstrations that never reach the flag).
     """
     r = demos.rewards
     if demos.n and not demos.terminated.any() and np.ptp(r) == 0:
@@ -180,23 +181,22 @@ def data_warnings(demos: Demos, gamma: float, task: Task | None = None) -> list[
             f"policy has the same model return {r[0] / (1 - gamma):.4g}: nothing to learn "
             "(add demonstrations that reach the goal or fail)"
         ]
-    horizon = 1.0 / (1.0 - gamma)
-    if task is not None:
-        ends = [(sl.stop - 1, sl.stop - sl.start) for sl in demos.episode_slices()]
-        falls = [
-            length
-            for last, length in ends
-            if demos.terminated[last] and task.success(True, False, length) is False
-        ]
-        if falls and float(np.median(falls)) > horizon:
-            return [
-                f"the recorded failures come after {np.median(falls):.0f} steps (median of "
-                f"{len(falls)}), beyond the discount's horizon 1/(1 - gamma) = {horizon:.0f} "
-                "steps: J_hat cannot tell a policy that fails that late from one that never "
-                "fails (nopg eval shows which; record episodes that fail sooner, or fit with "
-                "--gamma closer to 1)"
-            ]
     return []
+
+
+def late_failures(demos: Demos, gamma: float, task: Task) -> float | None:
+    """The median length of the recorded episodes that end in a failure, where it exceeds
+    the discount's horizon 1/(1 − γ) (else None): a failure then weighs little in any
+    return — random cart-pole data fall after ≈ 250 steps, γ = 0.99 sees ≈ 100."""
+    ends = [(sl.stop - 1, sl.stop - sl.start) for sl in demos.episode_slices()]
+    falls = [
+        length
+        for last, length in ends
+        if demos.terminated[last] and task.success(True, False, length) is False
+    ]
+    if falls and float(np.median(falls)) > 1.0 / (1.0 - gamma):
+        return float(np.median(falls))
+    return None
 
 
 def policy_bounds(task: Task, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -226,10 +226,13 @@ class Prepared:
     h_s: np.ndarray
     h_a: np.ndarray
     widening: np.ndarray  # (dA,) factors applied to the CV action bandwidths
-    gamma: float
+    gamma: float  # the model's discount: the task's per-step γ to the power model_step
     action_low: np.ndarray  # (dA,) the policy's range, ``policy_bounds``
     action_high: np.ndarray
     support: Support
+    data: Demos  # the transitions the model holds (``model_step.coarsen`` of the demos)
+    model_step: int = 1
+    step_gamma: float = 0.99  # the task's per-step discount (eval's discounted return)
 
 
 def _check_reach(h: np.ndarray, x: np.ndarray, what: str, demos: Demos) -> None:
@@ -329,11 +332,14 @@ def prepare(
     (Algorithm 1's inputs). Long because its steps depend on each other in this order
     (neighbours need h_s, the widening needs the neighbours, the support kernel the
     widening); the checks and the first bandwidths are their own functions."""
-    S, A = demos.observations, demos.actions
     _check_fits_task(demos, task)
+    step = cfg.model_step or task.model_step
+    step_gamma = task.gamma if cfg.gamma is None else cfg.gamma
+    values, demos = demos, coarsen(demos, step, step_gamma)
+    gamma = step_gamma**step
+    S, A = demos.observations, demos.actions
     low, high = policy_bounds(task, A)
     task_low, task_high = task.action_bounds()
-    gamma = task.gamma if cfg.gamma is None else cfg.gamma
     h_s, h_a, h_support, ha_over = _base_bandwidths(S, A, cfg, rng, task_low, task_high)
     _check_reach(h_s, np.concatenate([S, demos.next_observations]), "state", demos)
     if mu0 is None:
@@ -352,7 +358,7 @@ def prepare(
         h_support = h_support * widening**cfg.support_widening
     _check_reach(h_a, A, "action", demos)
     _check_reach(h_support, A, "support", demos)
-    support = support_model(demos, task, cfg, h_s, h_support, gamma)
+    support = support_model(demos, task, cfg, h_s, h_support, values, step_gamma)
     model = build_model(
         torch.as_tensor(A, dtype=DTYPE),
         torch.as_tensor(demos.rewards, dtype=DTYPE),
@@ -374,14 +380,25 @@ def prepare(
         action_low=low,
         action_high=high,
         support=support,
+        data=demos,
+        model_step=step,
+        step_gamma=step_gamma,
     )
 
 
 def support_model(
-    demos: Demos, task: Task, cfg: FitConfig, h_s: np.ndarray, h_a: np.ndarray, gamma: float
+    demos: Demos,
+    task: Task,
+    cfg: FitConfig,
+    h_s: np.ndarray,
+    h_a: np.ndarray,
+    values: Demos,
+    gamma: float,
 ) -> Support:
-    """The support measure of ``nopg.support`` for these data: the leave-one-out density
-    reference from each sample's state neighbours without itself, and V_halt."""
+    """The support measure of ``nopg.support`` for the model's transitions ``demos``: the
+    leave-one-out density reference from each sample's state neighbours without itself,
+    and V_halt and the best value from the recorded episodes ``values`` at the per-step
+    ``gamma`` (the model's overlapping k-step windows would count each reward k times)."""
     S, A = demos.observations, demos.actions
     self_nb = state_neighbours(S, S, h_s, cfg.candidates + 1, DTYPE)
     At, h = torch.as_tensor(A, dtype=DTYPE), torch.as_tensor(h_a, dtype=DTYPE)
@@ -390,7 +407,7 @@ def support_model(
     else:  # a single sample: nothing to leave it out against; it supports itself
         log_psi, idx = self_nb.log_psi, self_nb.idx
     # An episode that can end (a fall, a goal) makes "nothing more to earn" an outcome.
-    can_end = task.can_end or bool(demos.terminated.any())
+    can_end = task.can_end or bool(values.terminated.any())
     log_tau, log_tau_start = reference_log_tau(log_psi, At[idx], At, h, SUPPORT_RATIO)
     return Support(
         h=h,
@@ -399,9 +416,9 @@ def support_model(
         width=SUPPORT_WIDTH,
         beta=cfg.pessimism,
         halt_value=halt_value(
-            demos.rewards, demos.terminated, list(demos.episode_slices()), gamma, can_end
+            values.rewards, values.terminated, list(values.episode_slices()), gamma, can_end
         ),
-        best_value=best_value(demos.rewards, gamma, can_end),
+        best_value=best_value(values.rewards, gamma, can_end),
     )
 
 
@@ -544,7 +561,7 @@ def choose_start(up: Updater, demos: Demos, cfg: FitConfig) -> dict[str, float]:
 
 
 def optimise(
-    prep: Prepared, demos: Demos, task: Task, cfg: FitConfig, progress: bool, desc: str
+    prep: Prepared, task: Task, cfg: FitConfig, progress: bool, desc: str
 ) -> tuple[Updater, FitState, int, Evaluation, dict[str, Any]]:
     """Adam on one model's Ĵ from ``choose_start``'s policy. Returns the updater (its net
     holding the policy to keep), the loop's state, the final k, that policy's evaluation
@@ -552,10 +569,10 @@ def optimise(
     Ctrl+C), the ascent guard and the k* re-check share its locals; the start
     (``choose_start``) and the guard (``AscentGuard``) are already their own."""
     low, high = prep.action_low, prep.action_high
-    net = make_policy(cfg.variant, demos.observations, low, high, cfg.seed)
-    up = Updater(prep, net, cfg, demos.n)
+    net = make_policy(cfg.variant, prep.data.observations, low, high, cfg.seed)
+    up = Updater(prep, net, cfg, prep.data.n)
     t0 = time.perf_counter()
-    info: dict[str, Any] = {"starts_tried": choose_start(up, demos, cfg)}
+    info: dict[str, Any] = {"starts_tried": choose_start(up, prep.data, cfg)}
     info["truncation_bound"] = {"initial": up.bound()}
     first = up.evaluate(up.model.next_nb.k, grad=False, rows=cfg.k is None)
     if cfg.k is None:
@@ -620,7 +637,6 @@ Fit = tuple["Updater", FitState, int, Evaluation, dict[str, Any]]
 
 def _restarts(
     prep: Prepared,
-    demos: Demos,
     task: Task,
     cfg: FitConfig,
     progress: bool,
@@ -637,7 +653,7 @@ def _restarts(
         if state.stop_reason is not None:
             break
         cfg_r = replace(cfg, seed=cfg.seed + r)
-        fit_r = optimise(prep, demos, task, cfg_r, progress, f"{desc} {r}")
+        fit_r = optimise(prep, task, cfg_r, progress, f"{desc} {r}")
         for key in spent:
             spent[key] += fit_r[4].pop(key)
         for method, count in fit_r[4].pop("solves").items():
@@ -654,7 +670,6 @@ def _restarts(
 
 def _rival(
     prep: Prepared,
-    demos: Demos,
     task: Task,
     cfg: FitConfig,
     progress: bool,
@@ -670,7 +685,7 @@ def _rival(
     sup0 = replace(prep.support, beta=0.0)
     prep0 = replace(prep, model=replace(prep.model, support=sup0), support=sup0)
     cfg0 = replace(cfg, pessimism=0.0)
-    up0, state0, *_ = optimise(prep0, demos, task, cfg0, progress, "nopg fit, Eq. 34 rival")
+    up0, state0, *_ = optimise(prep0, task, cfg0, progress, "nopg fit, Eq. 34 rival")
     own = copy_state(net)
     net.load_state_dict(up0.net.state_dict())
     rival = up.evaluate(k, grad=False, support=True)
@@ -703,17 +718,17 @@ def run_fit(
     low, high = prep.action_low, prep.action_high
     desc = "nopg fit" if cfg.pessimism == 0 or not cfg.rival else "nopg fit, pessimistic"
     t_prep = time.perf_counter()
-    up, state, k, final, info = optimise(prep, demos, task, cfg, progress, desc)
+    up, state, k, final, info = optimise(prep, task, cfg, progress, desc)
     spent = {key: info.pop(key) for key in ("start_s", "updates_s")}
     solves = info.pop("solves")
     (up, state, k, final, info), solves = _restarts(
-        prep, demos, task, cfg, progress, desc, (up, state, k, final, info), spent, solves
+        prep, task, cfg, progress, desc, (up, state, k, final, info), spent, solves
     )
     t_opt = time.perf_counter()
     net = up.net
     info["chosen"] = "pessimistic" if prep.model.pessimistic else "eq34"
     if prep.model.pessimistic and cfg.rival and state.stop_reason is None:
-        final = _rival(prep, demos, task, cfg, progress, up, state, k, final, info)
+        final = _rival(prep, task, cfg, progress, up, state, k, final, info)
     bounds = info.pop("truncation_bound")
     bounds["final"] = up.bound()
     net.to("cpu")
@@ -733,16 +748,17 @@ def run_fit(
         **spent,  # over every restart
         "after_s": time.perf_counter() - t_opt,  # rival fit, final evaluation, trust checks
     }
+    data = prep.data  # the model's transitions: the recorded ones, or k-step windows of them
     snapshot = {
-        "support_states": torch.as_tensor(demos.observations, dtype=DTYPE),
-        "support_actions": torch.as_tensor(demos.actions, dtype=DTYPE),
-        "support_next_states": torch.as_tensor(demos.next_observations, dtype=DTYPE),
+        "support_states": torch.as_tensor(data.observations, dtype=DTYPE),
+        "support_actions": torch.as_tensor(data.actions, dtype=DTYPE),
+        "support_next_states": torch.as_tensor(data.next_observations, dtype=DTYPE),
         "q": torch.as_tensor(final.q),
         "mu": torch.as_tensor(final.mu),
         "h_s": torch.as_tensor(prep.h_s),
         "h_a": torch.as_tensor(prep.h_a),
         # For eval's preview of the support measure (``evaluate.model_preview``).
-        "support_terminated": torch.as_tensor(demos.terminated),
+        "support_terminated": torch.as_tensor(data.terminated),
         "mu0_states": prep.mu0_states,
     }
     return PolicyFile(net=net, metadata=meta, model=snapshot), state
@@ -763,13 +779,18 @@ def trust_checks(
     sensitivity: bool = True,
 ) -> tuple[SupportRecord, list[str]]:
     """The fitted policy's support metadata and the warnings that say where its Ĵ cannot be
-    trusted: visits off the data, Ĵ at the worst return, Ĵ resting on the state bandwidth
+    trusted: visits off the data, a model that rates even constant actions at the best
+    return (``constant_j_hats``), Ĵ at the worst return, Ĵ resting on the state bandwidth
     (``bandwidth_sensitivity``, pessimistic fits only). ev: the policy's final evaluation."""
     meta = support_metadata(prep.support, ev.off_data)
     warnings = []
     if ev.off_data is not None and ev.off_data > OFF_DATA_WARNING:
         warnings.append(off_data_warning(ev.off_data))
     worst, span = prep.support.halt_value, prep.support.span
+    best = prep.support.best_value
+    flat = [ev.j_hat, *constant_j_hats(prep, cfg, k)]
+    if all(math.isfinite(j) and best - j <= WORST_TOLERANCE * span for j in flat):
+        warnings.append(flat_warning(best, late_failures(demos, prep.step_gamma, task), prep))
     if math.isfinite(ev.j_hat) and ev.j_hat <= worst + WORST_TOLERANCE * span:
         warnings.append(
             f"the model rates the fitted policy at J_hat {ev.j_hat:.4g}, about the worst "
@@ -787,6 +808,44 @@ def trust_checks(
                 "where the policy goes; nopg eval --png)"
             )
     return meta, warnings
+
+
+def constant_j_hats(prep: Prepared, cfg: FitConfig, k: int) -> list[float]:
+    """Eq. 34's Ĵ (no leak: every data action is supported) of the two constant policies
+    at the ends of the policy's range. Where a model rates even those at the best return
+    the data allow, it does not see its dynamics lead anywhere: on random cart-pole data
+    with one-step transitions, a PD balancer, a controller that pushes the pole over and
+    both constants all get Ĵ ≈ 99.9 of 100 (``tests/test_model_step.py``)."""
+    model = replace(prep.model, support=None)
+    out = []
+    for a in (prep.action_low, prep.action_high):
+        act = torch.as_tensor(a, dtype=model.dtype)
+        n0 = len(prep.mu0_states)
+        ev = evaluate(
+            model,
+            variant(cfg.variant),
+            act.expand(model.n, 1, -1),
+            act.expand(n0, 1, -1),
+            min(k, model.next_nb.k),
+        )
+        out.append(ev.j_hat)
+    return out
+
+
+def flat_warning(best: float, late: float | None, prep: Prepared) -> str:
+    """The model rates constant actions at about the best return: Ĵ cannot rank policies."""
+    why = (
+        f"; the recorded failures come after {late:.0f} steps (median), beyond the discount's "
+        f"horizon 1/(1 - gamma) = {1.0 / (1.0 - prep.step_gamma):.0f} steps"
+        if late is not None
+        else ""
+    )
+    return (
+        f"the model rates even a constant action at about the best return the data allow "
+        f"({best:.4g}): J_hat cannot tell a policy that fails from one that works{why} (nopg eval "
+        f"shows which; record episodes that fail sooner, fit with --gamma closer to 1, or, "
+        f"where one step barely moves the state, with a --model-step above {prep.model_step})"
+    )
 
 
 def off_data_warning(off: float) -> str:
@@ -821,7 +880,7 @@ def bandwidth_sensitivity(
             support_bandwidth=tuple(float(x) for x in prep.support.h),
         )
         p = prepare(demos, task, alt, np.random.default_rng(cfg.seed), prep.mu0_states.numpy())
-        up = Updater(p, net, alt, demos.n)
+        up = Updater(p, net, alt, p.data.n)
         out[f"{f:g}"] = up.evaluate(min(k, up.model.next_nb.k), grad=False).j_hat
     return out
 
@@ -852,21 +911,22 @@ def _metadata(demos, task, cfg, prep, k, state, j_hat, low, high) -> PolicyMetad
         action_low=low.tolist(),
         action_high=high.tolist(),
         state_labels=list(task.state_labels),
-        gamma=prep.gamma,
+        gamma=prep.step_gamma,
+        model_step=prep.model_step,
         h_s=prep.h_s.tolist(),
         h_a=prep.h_a.tolist(),
         action_widening=prep.widening.tolist(),
         k=k,
-        kernel_dtype=str(kernel_dtype(cfg.precision, demos.n)).removeprefix("torch."),
+        kernel_dtype=str(kernel_dtype(cfg.precision, prep.data.n)).removeprefix("torch."),
         candidates=prep.model.next_nb.k,
-        n=demos.n,
+        n=prep.data.n,
         data_fingerprint=fingerprint(demos),
         data_files=list(demos.files),
         j_hat=j_hat,
         history=state.history,
         stop_reason=state.stop_reason,
         backtracks=state.backtracks,
-        warnings=data_warnings(demos, prep.gamma, task),
+        warnings=data_warnings(demos, prep.step_gamma),
         config=asdict(cfg),
         package_version=__version__,
         created_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),

@@ -44,6 +44,7 @@ class PolicyMetadata:
     action_low: list[float]
     action_high: list[float]
     gamma: float | None = None
+    model_step: int = 1  # environment steps per model transition (q, μ are over those)
     env_id: str | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     state_labels: list[str] = field(default_factory=list)
@@ -183,6 +184,7 @@ CHECKS: dict[str, Callable[[Any], bool]] = {
     "action_low": _numbers,
     "action_high": _numbers,
     "gamma": _maybe(_gamma),
+    "model_step": _count,
     "env_id": _maybe(_text),
     "env_kwargs": _object,
     "state_labels": _texts,

@@ -555,15 +555,35 @@ def test_rival_fit_keeps_the_policy_the_pessimistic_model_rates_higher(tmp_path)
     assert kept == max(sel["rival_j_hat"], sel["own_j_hat"]) == pf.metadata.j_hat
 
 
-def test_data_warn_when_failures_come_after_the_discount_horizon():
-    """Random cart-pole data fall after ≈ 260 steps, γ = 0.99 sees ≈ 100: fit says Ĵ cannot
-    tell a late fall from none. Mountaincar's terminal states are successes: no warning."""
+def test_late_failures_are_measured_against_the_discount_horizon():
+    """Random cart-pole data fall after ≈ 260 steps, γ = 0.99 sees ≈ 100. Mountaincar's
+    terminal states are successes: no failures at all."""
     from benchmarks.common import record
-    from nopg_cli.fit import data_warnings
+    from nopg_cli.fit import late_failures
 
     cart = get_task("cartpole")
-    falls = data_warnings(record(cart, "random", 0, samples=1000), cart.gamma, cart)
-    assert len(falls) == 1 and "horizon 1/(1 - gamma) = 100 steps" in falls[0]
-    assert data_warnings(record(cart, "random", 0, samples=1000), 0.999, cart) == []
+    data = record(cart, "random", 0, samples=1000)
+    late = late_failures(data, cart.gamma, cart)
+    assert late is not None and late > 100
+    assert late_failures(data, 0.999, cart) is None
     mc = get_task("mountaincar")
-    assert data_warnings(record(mc, "script", 0, episodes=2), mc.gamma, mc) == []
+    assert late_failures(record(mc, "script", 0, episodes=2), mc.gamma, mc) is None
+
+
+def test_fit_warns_when_its_model_rates_constant_actions_at_the_ceiling():
+    """One-step transitions of random 500 Hz cart-pole data: the model rates even constant
+    voltages at the 1/(1 − γ) ceiling, and fit says J_hat cannot rank policies (naming the
+    late failures and --model-step). The task's 20-step transitions see the pole fall."""
+    from benchmarks.common import record
+
+    cart = get_task("cartpole")
+    data = record(cart, "random", 0, samples=1000)
+    warned = {}
+    for step in (1, cart.model_step):
+        cfg = FitConfig(model_step=step, iterations=5)
+        pf, _ = run_fit(data, cart, cfg, progress=False)
+        warned[step] = [w for w in pf.metadata.warnings if "even a constant action" in w]
+        assert pf.metadata.model_step == step
+    assert len(warned[1]) == 1
+    assert "recorded failures come after" in warned[1][0] and "--model-step above 1" in warned[1][0]
+    assert warned[cart.model_step] == []

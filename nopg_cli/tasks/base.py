@@ -101,6 +101,9 @@ class Task:
     # A random-data run restarts from ``random_reset`` after this many steps (None: only when
     # the env ends the episode).
     random_reset_every: int | None = None
+    # Environment steps per model transition (``nopg_cli.model_step``): more than 1 where
+    # one step moves the state by much less than a kernel bandwidth (a 500 Hz cart-pole).
+    model_step: int = 1
 
     # -- the environment ------------------------------------------------------------------
     def make_env(self, render_mode: str | None = None, horizon: int | None = None) -> gym.Env:

@@ -34,6 +34,9 @@ class CartPoleTask(Task):
     noise_std: float = 1.0
     eval_episodes: int = 5
     can_end: bool = True
+    # At 500 Hz a step moves θ by ~0.1 of its bandwidth and the model's drift is kernel noise;
+    # with 20 steps (40 ms) per transition it sees the pole fall (``nopg_cli.model_step``).
+    model_step: int = 20
     state_labels: tuple[str, ...] = ("theta", "x_dot", "theta_dot")
     keymap: KeyMap | None = KeyMap(
         bindings=(("left", (-6.0,)), ("right", (6.0,))),

@@ -1,0 +1,133 @@
+"""The model's time step (``nopg_cli.model_step``): k-step windows and what they buy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import synthetic_demos
+from hypothesis import given
+from hypothesis import strategies as st
+
+from nopg_cli.errors import NopgError
+from nopg_cli.model_step import chains, coarsen
+
+
+def reference_windows(demos, k: int, gamma: float) -> list[tuple]:
+    """Each kept window by a plain walk: (start, mean action, discounted reward, end)."""
+    out = []
+    for t in range(demos.n):
+        steps = [t]
+        while len(steps) < k and not demos.terminated[steps[-1]]:
+            u = steps[-1]
+            if not (
+                u + 1 < demos.n
+                and demos.episode[u + 1] == demos.episode[u]
+                and not demos.truncated[u]
+                and np.array_equal(demos.next_observations[u], demos.observations[u + 1])
+            ):
+                break
+            steps.append(u + 1)
+        if len(steps) == k or demos.terminated[steps[-1]]:
+            reward = sum(gamma**i * demos.rewards[s] for i, s in enumerate(steps))
+            out.append((t, demos.actions[steps].mean(0), reward, steps[-1]))
+    return out
+
+
+def test_one_step_is_the_data_themselves(demos) -> None:
+    assert coarsen(demos, 1, 0.9) is demos
+
+
+def test_windows_by_hand() -> None:
+    """Episodes of 5, 3 and 4 steps, the last ending in a terminal state, k = 3: windows
+    that a truncation cuts short are dropped, those a terminal state ends are kept."""
+    d = synthetic_demos((5, 3, 4), terminate_last=True)
+    d.rewards[:] = np.arange(d.n)
+    c = coarsen(d, 3, 0.5)
+    # episode 0: starts 0, 1, 2; episode 1: start 5; episode 2: 8, 9 full, 10 and 11 end.
+    np.testing.assert_array_equal(c.observations, d.observations[[0, 1, 2, 5, 8, 9, 10, 11]])
+    np.testing.assert_array_equal(
+        c.next_observations, d.next_observations[[2, 3, 4, 7, 10, 11, 11, 11]]
+    )
+    np.testing.assert_array_equal(c.terminated, [0, 0, 0, 0, 0, 1, 1, 1])
+    assert c.rewards[0] == 0 + 0.5 * 1 + 0.25 * 2
+    assert c.rewards[-1] == 11
+    np.testing.assert_allclose(c.actions[6], d.actions[10:12].mean(0))
+    assert c.metadata["model_step"] == 3 and c.files == d.files
+
+
+@given(
+    lengths=st.lists(st.integers(1, 9), min_size=1, max_size=5),
+    k=st.integers(2, 6),
+    terminate=st.booleans(),
+    gap=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_windows_match_a_plain_walk(lengths, k, terminate, gap, seed) -> None:
+    """Any episodes: the vectorised windows equal a step-by-step walk, including where an
+    episode's chain is broken (a state that does not continue its predecessor)."""
+    d = synthetic_demos(tuple(lengths), seed=seed, terminate_last=terminate)
+    if gap and d.n > 2:
+        d.observations[d.n // 2] += 1.0  # not the previous next state: the chain breaks
+    ref = reference_windows(d, k, 0.9)
+    if len(ref) < 2:
+        with pytest.raises(NopgError, match="model-step"):
+            coarsen(d, k, 0.9)
+        return
+    c = coarsen(d, k, 0.9)
+    assert c.n == len(ref)
+    for i, (t, act, rew, end) in enumerate(ref):
+        np.testing.assert_array_equal(c.observations[i], d.observations[t])
+        np.testing.assert_allclose(c.actions[i], act, rtol=1e-12)
+        np.testing.assert_allclose(c.rewards[i], rew, rtol=1e-12)
+        np.testing.assert_array_equal(c.next_observations[i], d.next_observations[end])
+        assert c.terminated[i] == d.terminated[end]
+    assert not chains(d)[-1]
+
+
+def test_too_short_episodes_are_refused() -> None:
+    d = synthetic_demos((2, 2))
+    with pytest.raises(NopgError, match="--model-step 5 needs episodes of at least 5"):
+        coarsen(d, 5, 0.9)
+
+
+@pytest.fixture(scope="module")
+def cartpole_random():
+    from benchmarks.common import record
+    from nopg_cli.tasks import get_task
+
+    task = get_task("cartpole")
+    return task, record(task, "random", 0, samples=1000)
+
+
+def _j_hats(task, demos, step: int) -> dict[str, float]:
+    """Ĵ of a balancing PD controller and of one that pushes the pole over, Eq. 34's model
+    (no leak: the test is about the dynamics), at the given model step."""
+    from nopg_cli.fit import FitConfig, Updater, prepare
+    from nopg_cli.policy import make_policy
+
+    torch.manual_seed(0)
+    cfg = FitConfig(pessimism=0.0, model_step=step, init="random")
+    prep = prepare(demos, task, cfg, np.random.default_rng(0))
+    out = {}
+    for name, sign in (("balance", 1.0), ("topple", -1.0)):
+        net = make_policy("d", prep.data.observations, prep.action_low, prep.action_high, 0)
+        up = Updater(prep, net, cfg, prep.data.n)
+        # The policy's mean: a clipped PD law on (θ, θ̇), through the network's own output.
+        gain = torch.tensor([60.0, 1.0, 6.0], dtype=torch.float64) * sign
+        low, high = (torch.as_tensor(x) for x in (prep.action_low, prep.action_high))
+        up.net.forward = lambda obs, g=gain, lo=low, hi=high: torch.clamp(obs @ g, lo, hi)[:, None]
+        up.net.draws = lambda obs, eta, f=up.net.forward: f(obs).unsqueeze(1)
+        out[name] = up.evaluate(prep.model.next_nb.k, grad=False).j_hat
+    return out
+
+
+def test_coarse_model_step_sees_the_cart_pole_fall(cartpole_random) -> None:
+    """At 500 Hz one step moves θ by ~0.1 bandwidth: the one-step model rates a controller
+    that pushes the pole over like one that balances it (both near the ceiling); with the
+    task's 20-step transitions the model tells them apart."""
+    task, demos = cartpole_random
+    fine, coarse = _j_hats(task, demos, 1), _j_hats(task, demos, task.model_step)
+    ceiling = 1.0 / (1.0 - task.gamma)
+    assert abs(fine["balance"] - fine["topple"]) < 0.02 * ceiling
+    assert coarse["balance"] - coarse["topple"] > 0.05 * ceiling
