@@ -495,6 +495,12 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
     help="Discount factor  [default: the task's, from the thesis]",
 )
 @click.option(
+    "--mirror/--no-mirror",
+    default=None,
+    help="Also fit the transitions' mirror images, where the task declares a sign symmetry "
+    "of its dynamics and reward  [default: whenever it does: cartpole]",
+)
+@click.option(
     "--model-step",
     type=click.IntRange(min=1),
     default=None,

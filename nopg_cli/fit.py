@@ -17,6 +17,7 @@ from tqdm import tqdm
 from nopg_cli import __version__
 from nopg_cli.demos import MAX_MAGNITUDE, MAX_REACH, Demos
 from nopg_cli.errors import NopgError
+from nopg_cli.mirror import mirrored
 from nopg_cli.model_step import coarsen
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_actions
 from nopg_cli.nopg.neighbours import state_neighbours
@@ -85,6 +86,9 @@ class FitConfig:
     support_bandwidth: tuple[float, ...] | None = None  # None: CV's action bandwidths
     # Environment steps per model transition (``nopg_cli.model_step``); None: the task's.
     model_step: int | None = None
+    # Add the transitions' mirror images where the task declares a symmetry
+    # (``Task.mirror_signs``, ``nopg_cli.mirror``); None: whenever it does.
+    mirror: bool | None = None
     # The policy's start: "bc" clones the demonstrated actions first, so a pessimistic
     # model starts where the data support it (a random policy acts off keyboard-style
     # demonstrations nearly everywhere, where every row leaks and the gradient is 0); "auto":
@@ -233,6 +237,7 @@ class Prepared:
     data: Demos  # the transitions the model holds (``model_step.coarsen`` of the demos)
     model_step: int = 1
     step_gamma: float = 0.99  # the task's per-step discount (eval's discounted return)
+    mirrored: bool = False  # ``data`` hold the demos' mirror images too
 
 
 def _check_reach(h: np.ndarray, x: np.ndarray, what: str, demos: Demos) -> None:
@@ -335,7 +340,13 @@ def prepare(
     _check_fits_task(demos, task)
     step = cfg.model_step or task.model_step
     step_gamma = task.gamma if cfg.gamma is None else cfg.gamma
-    values, demos = demos, coarsen(demos, step, step_gamma)
+    values = demos
+    if cfg.mirror and task.mirror_signs is None:
+        raise NopgError(f"task {task.name} declares no mirror symmetry; fit without --mirror")
+    signs = None if cfg.mirror is False else task.mirror_signs
+    if signs is not None:
+        demos = mirrored(demos, signs)
+    demos = coarsen(demos, step, step_gamma)
     gamma = step_gamma**step
     S, A = demos.observations, demos.actions
     low, high = policy_bounds(task, A)
@@ -383,6 +394,7 @@ def prepare(
         data=demos,
         model_step=step,
         step_gamma=step_gamma,
+        mirrored=signs is not None,
     )
 
 
@@ -788,7 +800,7 @@ def trust_checks(
         warnings.append(off_data_warning(ev.off_data))
     worst, span = prep.support.halt_value, prep.support.span
     best = prep.support.best_value
-    flat = [ev.j_hat, *constant_j_hats(prep, cfg, k)]
+    flat = constant_j_hats(prep, cfg, k)
     if all(math.isfinite(j) and best - j <= WORST_TOLERANCE * span for j in flat):
         warnings.append(flat_warning(best, late_failures(demos, prep.step_gamma, task), prep))
     if math.isfinite(ev.j_hat) and ev.j_hat <= worst + WORST_TOLERANCE * span:
@@ -913,6 +925,7 @@ def _metadata(demos, task, cfg, prep, k, state, j_hat, low, high) -> PolicyMetad
         state_labels=list(task.state_labels),
         gamma=prep.step_gamma,
         model_step=prep.model_step,
+        mirrored=prep.mirrored,
         h_s=prep.h_s.tolist(),
         h_a=prep.h_a.tolist(),
         action_widening=prep.widening.tolist(),

@@ -45,6 +45,7 @@ class PolicyMetadata:
     action_high: list[float]
     gamma: float | None = None
     model_step: int = 1  # environment steps per model transition (q, μ are over those)
+    mirrored: bool = False  # the model holds the data's mirror images too (``mirror``)
     env_id: str | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     state_labels: list[str] = field(default_factory=list)
@@ -185,6 +186,7 @@ CHECKS: dict[str, Callable[[Any], bool]] = {
     "action_high": _numbers,
     "gamma": _maybe(_gamma),
     "model_step": _count,
+    "mirrored": lambda x: isinstance(x, bool),
     "env_id": _maybe(_text),
     "env_kwargs": _object,
     "state_labels": _texts,

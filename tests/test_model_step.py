@@ -131,3 +131,57 @@ def test_coarse_model_step_sees_the_cart_pole_fall(cartpole_random) -> None:
     ceiling = 1.0 / (1.0 - task.gamma)
     assert abs(fine["balance"] - fine["topple"]) < 0.02 * ceiling
     assert coarse["balance"] - coarse["topple"] > 0.05 * ceiling
+
+
+def test_cartpole_mirror_maps_the_dynamics_onto_themselves() -> None:
+    """The symmetry cartpole declares: from the mirrored state with the negated voltage the
+    env reaches the mirrored next state with the same reward and end."""
+    from nopg_cli.tasks import get_task
+
+    task = get_task("cartpole")
+    signs = np.asarray(task.mirror_signs)
+    rng = np.random.default_rng(0)
+    env = task.make_env()
+    try:
+        for _ in range(20):
+            state = rng.uniform([-1, -0.2, -1, -2], [1, 0.2, 1, 2])
+            volt = rng.uniform(-24, 24, size=1).astype(np.float32)
+            out = []
+            for st_, v in ((state, volt), (-state, -volt)):
+                env.reset(seed=0)
+                task.set_state(env, st_)
+                obs, r, term, *_ = env.step(v)
+                out.append((np.asarray(obs, dtype=np.float64), r, term))
+            np.testing.assert_allclose(out[1][0], out[0][0] * signs, atol=1e-6)
+            assert out[1][1] == pytest.approx(out[0][1]) and out[1][2] == out[0][2]
+    finally:
+        env.close()
+
+
+def test_mirrored_data_are_the_images_as_new_episodes() -> None:
+    from nopg_cli.mirror import mirrored
+
+    d = synthetic_demos((4, 3), terminate_last=True)
+    m = mirrored(d, (-1.0, 1.0))
+    assert m.n == 2 * d.n and m.n_episodes == 2 * d.n_episodes
+    np.testing.assert_array_equal(m.observations[d.n :], d.observations * [-1.0, 1.0])
+    np.testing.assert_array_equal(m.actions[d.n :], -d.actions)
+    np.testing.assert_array_equal(m.rewards[d.n :], d.rewards)
+    np.testing.assert_array_equal(m.terminated[d.n :], d.terminated)
+    assert chains(m).sum() == 2 * chains(d).sum()  # the images chain as the data do
+    assert coarsen(m, 3, 0.9).n == 2 * coarsen(d, 3, 0.9).n
+
+
+def test_fit_mirrors_where_the_task_declares_a_symmetry(cartpole_random) -> None:
+    from nopg_cli.fit import FitConfig, prepare
+    from nopg_cli.tasks import get_task
+
+    task, demos = cartpole_random
+    on = prepare(demos, task, FitConfig(), np.random.default_rng(0))
+    off = prepare(demos, task, FitConfig(mirror=False), np.random.default_rng(0))
+    assert on.mirrored and not off.mirrored
+    assert on.data.n == 2 * off.data.n
+    assert np.allclose(on.action_low, -on.action_high)  # the images make the range symmetric
+    mc = get_task("mountaincar")
+    with pytest.raises(NopgError, match="declares no mirror symmetry"):
+        prepare(synthetic_demos((30, 30)), mc, FitConfig(mirror=True), np.random.default_rng(0))

@@ -177,3 +177,10 @@ def test_record_fit_eval_export_end_to_end(cli, tmp_path, name):
     r = cli("export", policy, "--out", tmp_path / "p.ts.pt")
     assert r.exit_code == 0, r.stderr
     assert "parity" in r.stdout
+
+
+def test_mirror_signs_fit_the_observation(task):
+    if task.mirror_signs is None:
+        return
+    assert len(task.mirror_signs) == task.spaces()[0].shape[0]
+    assert set(task.mirror_signs) <= {-1.0, 1.0}

@@ -104,6 +104,9 @@ class Task:
     # Environment steps per model transition (``nopg_cli.model_step``): more than 1 where
     # one step moves the state by much less than a kernel bandwidth (a 500 Hz cart-pole).
     model_step: int = 1
+    # A mirror symmetry of the dynamics and reward, as one sign per observation dimension
+    # (actions flip sign): fit adds each transition's mirror image (``nopg_cli.mirror``).
+    mirror_signs: tuple[float, ...] | None = None
 
     # -- the environment ------------------------------------------------------------------
     def make_env(self, render_mode: str | None = None, horizon: int | None = None) -> gym.Env:

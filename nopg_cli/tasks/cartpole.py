@@ -37,6 +37,9 @@ class CartPoleTask(Task):
     # At 500 Hz a step moves θ by ~0.1 of its bandwidth and the model's drift is kernel noise;
     # with 20 steps (40 ms) per transition it sees the pole fall (``nopg_cli.model_step``).
     model_step: int = 20
+    # (θ, ẋ, θ̇, V) → −(θ, ẋ, θ̇, V) maps the dynamics and cos θ onto themselves; random
+    # data often fall to one side only (seed 4 of 10³ samples: θ ≤ 0.008 throughout).
+    mirror_signs: tuple[float, ...] | None = (-1.0, -1.0, -1.0)
     state_labels: tuple[str, ...] = ("theta", "x_dot", "theta_dot")
     keymap: KeyMap | None = KeyMap(
         bindings=(("left", (-6.0,)), ("right", (6.0,))),
