@@ -104,15 +104,8 @@ SWEEPS = {
             "settings (Table C4) differ from ours: 1500 updates, lr 5·10⁻², action h-factor "
             "20, policy output 5·tanh (±5 V, the data's range) where ours spans ±24 V."
         ),
-        note=(
-            "Why rows fall short: the model rates every policy near the 1/(1−γ) = 100 "
-            "ceiling (Ĵ) whatever its rollouts do (discounted return). Random data hold few "
-            "falls — terminal transitions: none at n ≤ 300, ≈3 per 10³ above — and the "
-            "kernel model's rows are normalised over data neighbours, so a policy that drives "
-            "the pole out of the data's states is still modelled as staying among them. With "
-            "Ĵ flat, where a fit ends is close to chance: see min / max. (The fit keeps the "
-            "policy inside the data's ±5 V, so 'at bound', against the task's ±24 V, is 0.)"
-        ),
+        # Why rows fall short is written by hand: benchmarks/notes/random_cartpole.md.
+        note="",
     ),
 }
 

@@ -645,8 +645,10 @@ def _fit_summary(out: Path, m: PolicyMetadata) -> str:
         if sp is not None and sp.off_data is not None
         else "support of its predicted visits not measured"
     )
+    what = f"{m.n} transitions" + (f" of {m.model_step} steps" if m.model_step > 1 else "")
+    what += " (with their mirror images)" if m.mirrored else ""
     return (
-        f"wrote {out}: NOPG-{m.variant.upper()} on {m.n} transitions, "
+        f"wrote {out}: NOPG-{m.variant.upper()} on {what}, "
         f"J_hat {m.j_hat:.4g}, k {m.k}, h_s {_fmt(m.h_s)}, "
         f"h_a {_fmt(m.h_a)} (widened x{_fmt(m.action_widening)}), {supported}"
         + (f" (pessimism {sp.pessimism:g})" if sp is not None else "")

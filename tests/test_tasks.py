@@ -171,6 +171,9 @@ def test_record_fit_eval_export_end_to_end(cli, tmp_path, name):
     assert r.exit_code == 0, r.stderr
     r = cli("fit", demo, "--out", policy, "--iterations", "2", "--quiet")
     assert r.exit_code == 0, r.stderr
+    task = get_task(name)
+    assert (f"transitions of {task.model_step} steps" in r.stdout) == (task.model_step > 1)
+    assert ("mirror images" in r.stdout) == (task.mirror_signs is not None)
     r = cli("eval", policy, "--episodes", "1", "--horizon", "20")
     assert r.exit_code == 0, r.stderr
     assert "model's J_hat" in r.stdout
