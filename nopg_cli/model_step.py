@@ -45,7 +45,8 @@ def coarsen(demos: Demos, k: int, gamma: float) -> Demos:
     ends it (after a terminal state the return is 0, so a shorter window is exact). Windows
     that a cut — truncation, the end of the data, a break in the chain — leaves shorter are
     dropped: their sum would be discounted as if k steps had passed. k = 1 returns
-    ``demos`` itself. Raises ``NopgError`` when fewer than 2 windows remain.
+    ``demos`` itself. Raises ``NopgError`` when fewer than 2 windows remain or none spans
+    k steps.
     """
     if k < 1:
         raise NopgError(f"model step must be ≥ 1, not {k}")
@@ -60,12 +61,14 @@ def coarsen(demos: Demos, k: int, gamma: float) -> Demos:
             run[t] = run[t + 1] + 1
     span = np.minimum(run, k)
     last = np.arange(n) + span - 1
-    keep = (span == k) | demos.terminated[last]
+    full = span == k
+    keep = full | demos.terminated[last]
     starts = np.flatnonzero(keep)
-    if len(starts) < 2:
+    # Without a full window every transition would run to its episode's end: no dynamics.
+    if len(starts) < 2 or not full.any():
         raise NopgError(
             f"--model-step {k} needs episodes of at least {k} chained steps; these data have "
-            f"{len(starts)} such window(s) (fit with --model-step 1)",
+            f"{int(full.sum())} such window(s) (fit with --model-step 1)",
             ", ".join(demos.files) or None,
         )
     offsets = np.arange(k)

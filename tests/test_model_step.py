@@ -70,7 +70,7 @@ def test_windows_match_a_plain_walk(lengths, k, terminate, gap, seed) -> None:
     if gap and d.n > 2:
         d.observations[d.n // 2] += 1.0  # not the previous next state: the chain breaks
     ref = reference_windows(d, k, 0.9)
-    if len(ref) < 2:
+    if len(ref) < 2 or not any(end - t + 1 == k for t, _, _, end in ref):
         with pytest.raises(NopgError, match="model-step"):
             coarsen(d, k, 0.9)
         return
@@ -185,3 +185,20 @@ def test_fit_mirrors_where_the_task_declares_a_symmetry(cartpole_random) -> None
     mc = get_task("mountaincar")
     with pytest.raises(NopgError, match="declares no mirror symmetry"):
         prepare(synthetic_demos((30, 30)), mc, FitConfig(mirror=True), np.random.default_rng(0))
+
+
+def test_cli_refuses_impossible_model_options(cli, tmp_path) -> None:
+    """A one-line error and exit code 2, nothing written: a mirror the task does not have,
+    a model step longer than every episode."""
+    demo, out = tmp_path / "mc.npz", tmp_path / "p.pt"
+    # One episode of 334 steps that reaches the flag: every 600-step window would run from
+    # its start to the flag.
+    r = cli("record", "mountaincar", "--source", "script", "--episodes", "1", "--out", demo)
+    assert r.exit_code == 0, r.stderr
+    for extra, says in (
+        (["--mirror"], "declares no mirror symmetry"),
+        (["--model-step", "600"], "--model-step 600 needs episodes of at least 600"),
+    ):
+        r = cli("fit", demo, "--out", out, "--quiet", *extra)
+        assert r.exit_code == 2 and says in r.stderr and len(r.stderr.strip().splitlines()) == 1
+        assert not out.exists()
