@@ -72,7 +72,7 @@ MAX_MAGNITUDE = 1e9
 MAX_REACH = 1e12
 # Chained states are copied, not recomputed, so they match exactly; the slack only forgives
 # files written by other tools in float32.
-_CHAIN_ATOL = 1e-6
+CHAIN_ATOL = 1e-6
 
 
 @dataclass(frozen=True, eq=False)
@@ -435,7 +435,7 @@ def validate(demos: Demos, path: str | Path | None = None) -> None:
         )
     inner = ~last[:-1]
     gap = np.abs(demos.next_observations[:-1] - demos.observations[1:]).max(axis=1)
-    broken = np.flatnonzero(inner & (gap > _CHAIN_ATOL))
+    broken = np.flatnonzero(inner & (gap > CHAIN_ATOL))
     if broken.size:
         raise NopgError(
             f"transition {int(broken[0])} does not chain: its next observation is not the "

@@ -234,7 +234,10 @@ class Prepared:
     action_low: np.ndarray  # (dA,) the policy's range, ``policy_bounds``
     action_high: np.ndarray
     support: Support
-    data: Demos  # the transitions the model holds (``model_step.coarsen`` of the demos)
+    # The transitions the model holds (the demos, their mirror images, in k-step windows):
+    # not a recording — windows overlap and end in terminal states mid-episode — so nothing
+    # reads episodes from it (V_halt comes from the recorded demos).
+    data: Demos
     model_step: int = 1
     step_gamma: float = 0.99  # the task's per-step discount (eval's discounted return)
     mirrored: bool = False  # ``data`` hold the demos' mirror images too
@@ -346,10 +349,12 @@ def prepare(
     signs = None if cfg.mirror is False else task.mirror_signs
     if signs is not None:
         demos = mirrored(demos, signs)
+    # The recorded actions, not the k-step means: their range would depend on where the
+    # data's episodes ended (a window a fall cuts short keeps one raw action).
+    low, high = policy_bounds(task, demos.actions)
     demos = coarsen(demos, step, step_gamma)
     gamma = step_gamma**step
     S, A = demos.observations, demos.actions
-    low, high = policy_bounds(task, A)
     task_low, task_high = task.action_bounds()
     h_s, h_a, h_support, ha_over = _base_bandwidths(S, A, cfg, rng, task_low, task_high)
     _check_reach(h_s, np.concatenate([S, demos.next_observations]), "state", demos)
@@ -800,8 +805,9 @@ def trust_checks(
         warnings.append(off_data_warning(ev.off_data))
     worst, span = prep.support.halt_value, prep.support.span
     best = prep.support.best_value
-    flat = constant_j_hats(prep, cfg, k)
-    if all(math.isfinite(j) and best - j <= WORST_TOLERANCE * span for j in flat):
+    # After Ctrl+C the user wants the policy now: no extra solves.
+    flat = constant_j_hats(prep, cfg, k) if sensitivity else []
+    if flat and all(math.isfinite(j) and best - j <= WORST_TOLERANCE * span for j in flat):
         warnings.append(flat_warning(best, late_failures(demos, prep.step_gamma, task), prep))
     if math.isfinite(ev.j_hat) and ev.j_hat <= worst + WORST_TOLERANCE * span:
         warnings.append(

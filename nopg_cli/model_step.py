@@ -20,20 +20,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from nopg_cli.demos import Demos
+from nopg_cli.demos import CHAIN_ATOL, Demos
 from nopg_cli.errors import NopgError
 
 
 def chains(demos: Demos) -> np.ndarray:
     """(n,) bool: transition t continues into t + 1 (same episode, not ended there, and
-    ``next_observations[t] == observations[t + 1]``); False for the last."""
+    ``next_observations[t]`` equals ``observations[t + 1]`` within the tolerance the loader
+    accepts for files written in float32, ``CHAIN_ATOL``); False for the last."""
     out = np.zeros(demos.n, dtype=bool)
     if demos.n > 1:
         out[:-1] = (
             (demos.episode[:-1] == demos.episode[1:])
             & ~demos.terminated[:-1]
             & ~demos.truncated[:-1]
-            & np.all(demos.next_observations[:-1] == demos.observations[1:], axis=1)
+            & np.all(
+                np.abs(demos.next_observations[:-1] - demos.observations[1:]) <= CHAIN_ATOL, axis=1
+            )
         )
     return out
 
@@ -67,8 +70,9 @@ def coarsen(demos: Demos, k: int, gamma: float) -> Demos:
     # Without a full window every transition would run to its episode's end: no dynamics.
     if len(starts) < 2 or not full.any():
         raise NopgError(
-            f"--model-step {k} needs episodes of at least {k} chained steps; these data have "
-            f"{int(full.sum())} such window(s) (fit with --model-step 1)",
+            f"--model-step {k} needs episodes of at least {k} chained steps; these data give "
+            f"{len(starts)} window(s), {int(full.sum())} of them {k} steps long (fit with a "
+            "smaller --model-step)",
             ", ".join(demos.files) or None,
         )
     offsets = np.arange(k)

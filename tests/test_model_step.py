@@ -85,6 +85,15 @@ def test_windows_match_a_plain_walk(lengths, k, terminate, gap, seed) -> None:
     assert not chains(d)[-1]
 
 
+def test_float32_chains_within_the_loaders_tolerance_still_chain() -> None:
+    """Files written in float32 by other tools chain within ``CHAIN_ATOL`` (the loader
+    accepts them): their windows are the same as for exact chains."""
+    d = synthetic_demos((30,))
+    d.next_observations[:-1] = d.observations[1:] + 1e-7
+    assert chains(d)[:-1].all()
+    assert coarsen(d, 5, 0.9).n == 26
+
+
 def test_too_short_episodes_are_refused() -> None:
     d = synthetic_demos((2, 2))
     with pytest.raises(NopgError, match="--model-step 5 needs episodes of at least 5"):
@@ -182,6 +191,9 @@ def test_fit_mirrors_where_the_task_declares_a_symmetry(cartpole_random) -> None
     assert on.mirrored and not off.mirrored
     assert on.data.n == 2 * off.data.n
     assert np.allclose(on.action_low, -on.action_high)  # the images make the range symmetric
+    # The range is the recorded voltages', not the 20-step means' (which depend on where
+    # the episodes fell).
+    np.testing.assert_allclose(on.action_high, np.abs(demos.actions).max(0))
     mc = get_task("mountaincar")
     with pytest.raises(NopgError, match="declares no mirror symmetry"):
         prepare(synthetic_demos((30, 30)), mc, FitConfig(mirror=True), np.random.default_rng(0))

@@ -187,3 +187,5 @@ def test_mirror_signs_fit_the_observation(task):
         return
     assert len(task.mirror_signs) == task.spaces()[0].shape[0]
     assert set(task.mirror_signs) <= {-1.0, 1.0}
+    low, high = task.action_bounds()  # the images negate actions: the bounds must allow it
+    np.testing.assert_array_equal(low, -high)
