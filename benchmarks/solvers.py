@@ -91,9 +91,10 @@ def measure(task_name: str, source: str, how: dict[str, Any], noise: float | Non
     demos = record(task, source, 0, task.noise_std if noise is None else noise, **how)
     cfg = FitConfig()
     prep = prepare(demos, task, cfg, np.random.default_rng(cfg.seed))
-    net = make_policy(cfg.variant, demos.observations, prep.action_low, prep.action_high, 0)
-    up = Updater(prep, net, cfg, demos.n)
-    choose_start(up, demos, cfg)
+    # The model's transitions, as fit uses them (cart-pole: 20-step windows, mirror images).
+    net = make_policy(cfg.variant, prep.data.observations, prep.action_low, prep.action_high, 0)
+    up = Updater(prep, net, cfg)
+    choose_start(up, prep.data, cfg)
     first = up.evaluate(up.model.next_nb.k, grad=False, rows=True)
     assert first.rows is not None
     k = min(choose_k(first.rows, cfg.kl_delta), up.model.next_nb.k)

@@ -80,7 +80,7 @@ def measure(
     prepare_s = time.perf_counter() - t0
 
     net = make_policy(variant, demos.observations, prep.action_low, prep.action_high, seed)
-    up = Updater(prep, net, cfg, demos.n)  # the fit loop's own state and steps
+    up = Updater(prep, net, cfg)  # the fit loop's own state and steps
     first = up.evaluate(up.model.next_nb.k, grad=False, rows=True)
     assert first.rows is not None
     k = choose_k(first.rows, cfg.kl_delta)

@@ -460,7 +460,8 @@ class Updater:
     and the fit's ``Solver``, which carries warm starts and a preconditioner from one update
     to the next. ``run_fit`` and ``benchmarks/speed.py`` run the same updates."""
 
-    def __init__(self, prep: Prepared, net: PolicyNet, cfg: FitConfig, n: int) -> None:
+    def __init__(self, prep: Prepared, net: PolicyNet, cfg: FitConfig) -> None:
+        n = prep.data.n  # the model's transitions (k-step windows, mirror images included)
         # --device moves the θ-dependent tensor work (kernels, top-k, backward); the sparse
         # solve always runs on the CPU with scipy.
         self.device = torch.device(cfg.device)
@@ -587,7 +588,7 @@ def optimise(
     (``choose_start``) and the guard (``AscentGuard``) are already their own."""
     low, high = prep.action_low, prep.action_high
     net = make_policy(cfg.variant, prep.data.observations, low, high, cfg.seed)
-    up = Updater(prep, net, cfg, prep.data.n)
+    up = Updater(prep, net, cfg)
     t0 = time.perf_counter()
     info: dict[str, Any] = {"starts_tried": choose_start(up, prep.data, cfg)}
     info["truncation_bound"] = {"initial": up.bound()}
@@ -898,7 +899,7 @@ def bandwidth_sensitivity(
             support_bandwidth=tuple(float(x) for x in prep.support.h),
         )
         p = prepare(demos, task, alt, np.random.default_rng(cfg.seed), prep.mu0_states.numpy())
-        up = Updater(p, net, alt, p.data.n)
+        up = Updater(p, net, alt)
         out[f"{f:g}"] = up.evaluate(min(k, up.model.next_nb.k), grad=False).j_hat
     return out
 

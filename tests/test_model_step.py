@@ -121,7 +121,7 @@ def _j_hats(task, demos, step: int) -> dict[str, float]:
     out = {}
     for name, sign in (("balance", 1.0), ("topple", -1.0)):
         net = make_policy("d", prep.data.observations, prep.action_low, prep.action_high, 0)
-        up = Updater(prep, net, cfg, prep.data.n)
+        up = Updater(prep, net, cfg)
         # The policy's mean: a clipped PD law on (θ, θ̇), through the network's own output.
         gain = torch.tensor([60.0, 1.0, 6.0], dtype=torch.float64) * sign
         low, high = (torch.as_tensor(x) for x in (prep.action_low, prep.action_high))
