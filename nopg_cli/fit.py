@@ -579,7 +579,7 @@ def choose_start(up: Updater, demos: Demos, cfg: FitConfig) -> dict[str, float]:
 
 
 def optimise(
-    prep: Prepared, task: Task, cfg: FitConfig, progress: bool, desc: str
+    prep: Prepared, cfg: FitConfig, progress: bool, desc: str
 ) -> tuple[Updater, FitState, int, Evaluation, dict[str, Any]]:
     """Adam on one model's Ĵ from ``choose_start``'s policy. Returns the updater (its net
     holding the policy to keep), the loop's state, the final k, that policy's evaluation
@@ -655,7 +655,6 @@ Fit = tuple["Updater", FitState, int, Evaluation, dict[str, Any]]
 
 def _restarts(
     prep: Prepared,
-    task: Task,
     cfg: FitConfig,
     progress: bool,
     desc: str,
@@ -671,7 +670,7 @@ def _restarts(
         if state.stop_reason is not None:
             break
         cfg_r = replace(cfg, seed=cfg.seed + r)
-        fit_r = optimise(prep, task, cfg_r, progress, f"{desc} {r}")
+        fit_r = optimise(prep, cfg_r, progress, f"{desc} {r}")
         for key in spent:
             spent[key] += fit_r[4].pop(key)
         for method, count in fit_r[4].pop("solves").items():
@@ -688,7 +687,6 @@ def _restarts(
 
 def _rival(
     prep: Prepared,
-    task: Task,
     cfg: FitConfig,
     progress: bool,
     up: Updater,
@@ -703,7 +701,7 @@ def _rival(
     sup0 = replace(prep.support, beta=0.0)
     prep0 = replace(prep, model=replace(prep.model, support=sup0), support=sup0)
     cfg0 = replace(cfg, pessimism=0.0)
-    up0, state0, *_ = optimise(prep0, task, cfg0, progress, "nopg fit, Eq. 34 rival")
+    up0, state0, *_ = optimise(prep0, cfg0, progress, "nopg fit, Eq. 34 rival")
     own = copy_state(net)
     net.load_state_dict(up0.net.state_dict())
     rival = up.evaluate(k, grad=False, support=True)
@@ -736,23 +734,23 @@ def run_fit(
     low, high = prep.action_low, prep.action_high
     desc = "nopg fit" if cfg.pessimism == 0 or not cfg.rival else "nopg fit, pessimistic"
     t_prep = time.perf_counter()
-    up, state, k, final, info = optimise(prep, task, cfg, progress, desc)
+    up, state, k, final, info = optimise(prep, cfg, progress, desc)
     spent = {key: info.pop(key) for key in ("start_s", "updates_s")}
     solves = info.pop("solves")
     (up, state, k, final, info), solves = _restarts(
-        prep, task, cfg, progress, desc, (up, state, k, final, info), spent, solves
+        prep, cfg, progress, desc, (up, state, k, final, info), spent, solves
     )
     t_opt = time.perf_counter()
     net = up.net
     info["chosen"] = "pessimistic" if prep.model.pessimistic else "eq34"
     if prep.model.pessimistic and cfg.rival and state.stop_reason is None:
-        final = _rival(prep, task, cfg, progress, up, state, k, final, info)
+        final = _rival(prep, cfg, progress, up, state, k, final, info)
     bounds = info.pop("truncation_bound")
     bounds["final"] = up.bound()
     net.to("cpu")
-    # After Ctrl+C the user wants the policy now: the two extra models are skipped.
+    # After Ctrl+C the user wants the policy now: the checks that solve other models are skipped.
     support, warnings = trust_checks(
-        demos, task, cfg, prep, net, k, final, sensitivity=state.stop_reason != "interrupted"
+        demos, task, cfg, prep, net, k, final, extra_solves=state.stop_reason != "interrupted"
     )
     meta = _metadata(demos, task, cfg, prep, k, state, final.j_hat, low, high)
     meta.selection = info  # starts tried, and which fit's policy was kept, with Ĵs
@@ -794,20 +792,20 @@ def trust_checks(
     net: PolicyNet,
     k: int,
     ev: Evaluation,
-    sensitivity: bool = True,
+    extra_solves: bool = True,
 ) -> tuple[SupportRecord, list[str]]:
     """The fitted policy's support metadata and the warnings that say where its Ĵ cannot be
     trusted: visits off the data, a model that rates even constant actions at the best
     return (``constant_j_hats``), Ĵ at the worst return, Ĵ resting on the state bandwidth
-    (``bandwidth_sensitivity``, pessimistic fits only). ev: the policy's final evaluation."""
+    (``bandwidth_sensitivity``, pessimistic fits only). ev: the policy's final evaluation;
+    extra_solves: False skips the two checks that solve other models (after Ctrl+C)."""
     meta = support_metadata(prep.support, ev.off_data)
     warnings = []
     if ev.off_data is not None and ev.off_data > OFF_DATA_WARNING:
         warnings.append(off_data_warning(ev.off_data))
     worst, span = prep.support.halt_value, prep.support.span
     best = prep.support.best_value
-    # After Ctrl+C the user wants the policy now: no extra solves.
-    flat = constant_j_hats(prep, cfg, k) if sensitivity else []
+    flat = constant_j_hats(prep, cfg, k) if extra_solves else []
     if flat and all(math.isfinite(j) and best - j <= WORST_TOLERANCE * span for j in flat):
         warnings.append(flat_warning(best, late_failures(demos, prep.step_gamma, task), prep))
     if math.isfinite(ev.j_hat) and ev.j_hat <= worst + WORST_TOLERANCE * span:
@@ -816,7 +814,7 @@ def trust_checks(
             f"return the data allow ({worst:.4g}): it found no policy that does better on "
             "these data (record demonstrations that reach the goal from more states)"
         )
-    if sensitivity and prep.model.pessimistic and math.isfinite(ev.j_hat):
+    if extra_solves and prep.model.pessimistic and math.isfinite(ev.j_hat):
         alt = bandwidth_sensitivity(demos, task, cfg, prep, net, k)
         meta.j_hat_state_bandwidth = alt
         factor = min(alt, key=lambda f: alt[f])
@@ -836,16 +834,12 @@ def constant_j_hats(prep: Prepared, cfg: FitConfig, k: int) -> list[float]:
     with one-step transitions, a PD balancer, a controller that pushes the pole over and
     both constants all get Ĵ ≈ 99.9 of 100 (``tests/test_model_step.py``)."""
     model = replace(prep.model, support=None)
+    n0, rows = len(prep.mu0_states), variant(cfg.variant)
     out = []
     for a in (prep.action_low, prep.action_high):
         act = torch.as_tensor(a, dtype=model.dtype)
-        n0 = len(prep.mu0_states)
         ev = evaluate(
-            model,
-            variant(cfg.variant),
-            act.expand(model.n, 1, -1),
-            act.expand(n0, 1, -1),
-            min(k, model.next_nb.k),
+            model, rows, act.expand(model.n, 1, -1), act.expand(n0, 1, -1), min(k, model.next_nb.k)
         )
         out.append(ev.j_hat)
     return out
