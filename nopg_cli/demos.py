@@ -75,6 +75,13 @@ MAX_REACH = 1e12
 CHAIN_ATOL = 1e-6
 
 
+def continues(demos: Demos) -> np.ndarray:
+    """(n − 1,) bool: each transition's next observation is the following transition's
+    observation, within ``CHAIN_ATOL`` (episode boundaries are the caller's business)."""
+    gap = np.abs(demos.next_observations[:-1] - demos.observations[1:])
+    return np.asarray(gap.max(axis=1, initial=0.0) <= CHAIN_ATOL)
+
+
 @dataclass(frozen=True, eq=False)
 class Demos:
     """Transitions of one task, from one file or several merged (see module docstring).
@@ -434,8 +441,7 @@ def validate(demos: Demos, path: str | Path | None = None) -> None:
             path,
         )
     inner = ~last[:-1]
-    gap = np.abs(demos.next_observations[:-1] - demos.observations[1:]).max(axis=1)
-    broken = np.flatnonzero(inner & (gap > CHAIN_ATOL))
+    broken = np.flatnonzero(inner & ~continues(demos))
     if broken.size:
         raise NopgError(
             f"transition {int(broken[0])} does not chain: its next observation is not the "

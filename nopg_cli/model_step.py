@@ -20,23 +20,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from nopg_cli.demos import CHAIN_ATOL, Demos
+from nopg_cli.demos import Demos, continues
 from nopg_cli.errors import NopgError
 
 
 def chains(demos: Demos) -> np.ndarray:
     """(n,) bool: transition t continues into t + 1 (same episode, not ended there, and
     ``next_observations[t]`` equals ``observations[t + 1]`` within the tolerance the loader
-    accepts for files written in float32, ``CHAIN_ATOL``); False for the last."""
+    accepts for files written in float32, ``demos.continues``); False for the last."""
     out = np.zeros(demos.n, dtype=bool)
     if demos.n > 1:
         out[:-1] = (
             (demos.episode[:-1] == demos.episode[1:])
             & ~demos.terminated[:-1]
             & ~demos.truncated[:-1]
-            & np.all(
-                np.abs(demos.next_observations[:-1] - demos.observations[1:]) <= CHAIN_ATOL, axis=1
-            )
+            & continues(demos)
         )
     return out
 
