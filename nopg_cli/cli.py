@@ -174,6 +174,14 @@ class TaskListHelp(click.Command):
     default=None,
     help="Keyboard steps per second; default: the env's render fps; 0: unthrottled.",
 )
+@click.option(
+    "--guide",
+    "guide_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="A policy file: start each episode where that policy's rollouts leave its data "
+    "(script, random; keyboard: a panel shows where and Enter accepts the start).",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
 @user_errors
 def record(
@@ -186,6 +194,7 @@ def record(
     seed: int | None,
     out: Path | None,
     fps: float | None,
+    guide_path: Path | None,
     force: bool,
 ) -> None:
     """Record demonstrations of TASK into one .npz, rewritten after every finished episode.
@@ -214,6 +223,10 @@ def record(
             shape = headless.parse_grid(grid_spec)
         except ValueError as e:
             raise NopgError(str(e)) from None
+    if guide_path is not None and source == "grid":
+        raise NopgError("--guide is for the keyboard, script and random sources, not grid")
+    if guide_path is not None and guide_path.resolve() == out.resolve():
+        raise NopgError("--out would overwrite the guide policy", out)
     rng = np.random.default_rng(seed)
     session = Session(
         t,
@@ -224,9 +237,11 @@ def record(
         seed=seed,
         fps=_fps_of(t, fps, source),
         **({"grid": grid_spec} if shape else {}),
+        **({"guided_by": guide_path.name} if guide_path is not None else {}),
     )
+    guide = None if guide_path is None else _load_guide(guide_path, t, seed)
     try:
-        _run_source(session, source, episodes, samples, shape, noise, rng, fps)
+        _run_source(session, source, episodes, samples, shape, noise, rng, fps, guide)
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)
     with deferred_signals():  # a second Ctrl+C waits for the last episodes to reach the disk
@@ -246,6 +261,7 @@ def _run_source(
     noise: float,
     rng: np.random.Generator,
     fps: float | None,
+    guide: Any = None,
 ) -> None:
     """Record from ``source`` into ``session`` until its budget (or the person) says stop."""
     from nopg_cli.record import headless
@@ -254,15 +270,51 @@ def _run_source(
         from nopg_cli.record.keyboard import KeyboardRecorder
 
         _require_display()
-        KeyboardRecorder(session, episodes=episodes, noise=noise, rng=rng, fps=fps).run()
+        visitation = None
+        if guide is not None:
+            from nopg_cli.evaluate import phase_maps
+
+            maps = phase_maps(guide.model.pf, session.task, size=48)
+            visitation = None if maps is None else maps.distribution
+        KeyboardRecorder(
+            session, episodes=episodes, noise=noise, rng=rng, fps=fps, guide=guide,
+            visitation=visitation,
+        ).run()  # fmt: skip
     else:
         eps = headless.source_episodes(
-            session.task, source, noise, rng, episodes=episodes, samples=samples, shape=shape
-        )
+            session.task, source, noise, rng, episodes=episodes, samples=samples, shape=shape,
+            guide=guide,
+        )  # fmt: skip
         try:
             headless.record(session, eps, save_each=source != "grid")
         except ValueError as e:  # a grid shape the task cannot use
             raise NopgError(str(e)) from None
+
+
+def _load_guide(path: Path, task: Any, seed: int) -> Any:
+    """The guide for ``--guide``: the policy's rollouts and where they leave its data."""
+    from nopg_cli.guide import make_guide
+    from nopg_cli.policy import load_policy
+
+    pf = load_policy(path)
+    try:
+        guide = make_guide(pf, task, seed=seed)
+    except NopgError as e:
+        raise NopgError(e.problem, path) from None
+    n, bad = len(guide.paths), sum(guide.failed)
+    if guide.gaps:
+        g = guide.gaps[0]
+        where = ", ".join(f"{k}={v:.3g}" for k, v in zip(task.state_labels, g.state, strict=False))
+        click.echo(
+            f"guide: {len(guide.gaps)} of {n} rollouts of {path.name} leave its data "
+            f"({bad} fail); first start at {where} (step {g.step})",
+            err=True,
+        )
+    else:
+        click.echo(
+            f"guide: {n} rollouts of {path.name} never leave its data; usual starts", err=True
+        )
+    return guide
 
 
 def _require_display() -> None:

@@ -11,10 +11,9 @@ import numpy as np
 import torch
 
 from nopg_cli.fit import FitConfig
+from nopg_cli.guide import support_model
 from nopg_cli.nopg.maps import basis, project, thin_fraction, thin_mass
-from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import off_data_share
-from nopg_cli.nopg.support import Support, conditional, log_density, unsupported
 from nopg_cli.policy import PolicyFile, PolicyNet
 from nopg_cli.policy_metadata import PolicyMetadata
 from nopg_cli.tasks import Task
@@ -254,34 +253,13 @@ def support_off_data(pf: PolicyFile, seed: int = 0) -> float | None:
     with the fit's support measure (None for files written before it existed)."""
     m, meta = pf.model, pf.metadata
     needs = ("mu0_states", "support_terminated", "support_next_states")
-    sp = meta.support
-    if sp is None or meta.gamma is None or any(k not in m for k in needs):
+    model = support_model(pf)
+    if model is None or meta.gamma is None or any(k not in m for k in needs):
         return None
-    h = torch.as_tensor(sp.h, dtype=torch.float64)
-    sup = Support(  # β = 0: the preview measures, it does not leak
-        h=h,
-        log_tau=float(sp.log_tau),
-        width=float(sp.width),
-        beta=0.0,
-        halt_value=float(sp.halt_value),
-        log_tau_start=float(sp.log_tau_start),
-    )
-    S, A = m["support_states"].numpy(), m["support_actions"].to(torch.float64)
-    h_s, k = m["h_s"].numpy(), min(len(S), meta.candidates or DEFAULTS.candidates)
-    z = int(meta.config.get("mc_policy", DEFAULTS.mc_policy))
-
-    def u_at(states: np.ndarray, start: bool = False) -> torch.Tensor:
-        nb = state_neighbours(S, states, h_s, k)
-        act = _policy_draws(pf.net, states, seed, z)
-        log_d = log_density(nb.log_psi, A[nb.idx], act, h)
-        if start:
-            return unsupported(sup.at_start(), conditional(log_d, nb.log_psi)).mean(1)
-        return unsupported(sup, log_d).mean(1)
-
     live = ~m["support_terminated"].numpy().astype(bool)
     mu = np.clip(m["mu"].numpy(), 0.0, None) * live
-    u = u_at(m["support_next_states"].numpy()).numpy() * live
-    u0 = float(u_at(m["mu0_states"].numpy(), start=True).mean())
+    u = model.unsupported(m["support_next_states"].numpy(), seed) * live
+    u0 = float(model.unsupported(m["mu0_states"].numpy(), seed, start=True).mean())
     return off_data_share(u0, mu, u, float(meta.gamma) ** meta.model_step)  # μ's own γ
 
 

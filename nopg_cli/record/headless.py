@@ -5,27 +5,49 @@ from __future__ import annotations
 import math
 from collections.abc import Generator
 from contextlib import closing
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from nopg_cli.demos import Demos, EpisodeBuffer, from_episodes
 from nopg_cli.record.session import Session, noisy, session_metadata
 from nopg_cli.tasks import Task
-from nopg_cli.tasks.base import Gridded, Scripted, require
+from nopg_cli.tasks.base import Gridded, Scripted, StartsAt, require
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+
+    from nopg_cli.guide import Guide
+
+
+def start(
+    task: Task, env: gym.Env, rng: np.random.Generator, guide: Guide | None, usual
+) -> np.ndarray:
+    """An episode's first observation: the guide's most needed start state, or ``usual``
+    (the source's own reset) without a guide or when the policy leaves its data nowhere."""
+    gap = guide.next_gap() if guide is not None else None
+    if gap is None:
+        return usual(env, rng)
+    return require(task, StartsAt).start_at(env, rng, gap.state)
+
+
+def _learn(guide: Guide | None, ep: EpisodeBuffer) -> None:
+    if guide is not None and len(ep):
+        guide.add(np.stack(ep.observations), np.stack(ep.actions))
 
 
 def script_episodes(
-    task: Task, episodes: int, noise: float, rng: np.random.Generator
+    task: Task, episodes: int, noise: float, rng: np.random.Generator, guide: Guide | None = None
 ) -> Generator[EpisodeBuffer, None, None]:
-    """``episodes`` full episodes of the task's scripted demonstrator, with action noise."""
+    """``episodes`` full episodes of the task's scripted demonstrator, with action noise;
+    with a ``guide``, each from where the policy most needs data (``nopg_cli.guide``)."""
     scripted = require(task, Scripted)
     low, high = task.action_bounds()
     env = task.make_env()
     try:
         for _ in range(episodes):
             policy = scripted.scripted_policy(rng)
-            obs = task.reset(env, rng)
+            obs = start(task, env, rng, guide, task.reset)
             ep = EpisodeBuffer()
             while True:
                 action = noisy(policy(obs), noise, rng, low, high)
@@ -35,22 +57,24 @@ def script_episodes(
                 obs = nxt
                 if term or trunc:
                     break
+            _learn(guide, ep)
             yield ep
     finally:
         env.close()
 
 
 def random_episodes(
-    task: Task, samples: int, noise: float, rng: np.random.Generator
+    task: Task, samples: int, noise: float, rng: np.random.Generator, guide: Guide | None = None
 ) -> Generator[EpisodeBuffer, None, None]:
     """``samples`` transitions of the task's random behaviour policy, in episodes that end
-    when the env ends them or every ``task.random_reset_every`` steps."""
+    when the env ends them or every ``task.random_reset_every`` steps; with a ``guide``,
+    each from where the policy most needs data."""
     low, high = task.action_bounds()
     every = task.random_reset_every
     env = task.make_env()
     try:
         ep = EpisodeBuffer()
-        obs = task.random_reset(env, rng)
+        obs = start(task, env, rng, guide, task.random_reset)
         for _ in range(samples):
             action = noisy(task.random_action(rng, obs), noise, rng, low, high)
             nxt, reward, term, trunc, _ = env.step(action.astype(env.action_space.dtype))
@@ -59,9 +83,10 @@ def random_episodes(
             ep.add(obs, action, float(reward), nxt, term, trunc)
             obs = nxt
             if term or trunc:
+                _learn(guide, ep)
                 yield ep
                 ep = EpisodeBuffer()
-                obs = task.random_reset(env, rng)
+                obs = start(task, env, rng, guide, task.random_reset)
         if len(ep):
             yield ep  # the last, cut episode (closed as truncated)
     finally:
@@ -98,13 +123,17 @@ def source_episodes(
     episodes: int = 0,
     samples: int = 0,
     shape: tuple[int, ...] | None = None,
+    guide: Guide | None = None,
 ) -> Generator[EpisodeBuffer, None, None]:
     """The episodes of headless ``source`` (script: ``episodes``, random: ``samples``,
-    grid: ``shape``), made lazily: the recorder saves each as it ends."""
+    grid: ``shape``), made lazily: the recorder saves each as it ends. A ``guide`` picks
+    the script's and random source's start states."""
+    if guide is not None and source == "grid":
+        raise ValueError("a grid covers its states already; --guide is for script and random")
     if source == "script":
-        return script_episodes(task, episodes, noise, rng)
+        return script_episodes(task, episodes, noise, rng, guide)
     if source == "random":
-        return random_episodes(task, samples, noise, rng)
+        return random_episodes(task, samples, noise, rng, guide)
     if source == "grid":
         assert shape is not None
         return grid_episodes(task, shape, noise, rng)

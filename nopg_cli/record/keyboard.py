@@ -6,6 +6,11 @@ throws that episode away and re-records it, Esc / q stops. While driving, n ends
 the episode now, r restarts it, Esc / q / closing the window stops (dropping only the
 unfinished episode).
 
+With a guide (``--guide POLICY``) a panel beside the env shows the phase plane: where the
+policy acts without support, its predicted visitation and rollouts, the demonstrations so
+far; each episode then first offers the most needed start state — Enter / g starts there,
+u from the task's usual starts — and the panel is redrawn as episodes are kept.
+
 Held keys are tracked from KEYDOWN/KEYUP events rather than ``pygame.key.get_pressed`` so
 that the same loop runs from injected events (tests, ``SDL_VIDEODRIVER=dummy``) and from a
 real keyboard.
@@ -14,20 +19,29 @@ real keyboard.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from nopg_cli.demos import EpisodeBuffer
 from nopg_cli.record.session import Session, noisy
 
+if TYPE_CHECKING:
+    from nopg_cli.guide import Guide
+
 KEEP_KEYS = {"right", "n"}
 DISCARD_KEYS = {"left", "r"}
 STOP_KEYS = {"escape", "q"}
+GUIDED_KEYS = {"return", "enter", "g"}
+USUAL_KEYS = {"u"}
 OVERLAY_HEIGHT = 72
 WINDOW_TITLE = "nopg record"
 
 EventSource = Callable[[], Sequence[object]]
+
+
+class _Stop(Exception):
+    """The person stopped on the guided-start screen."""
 
 
 class KeyboardRecorder:
@@ -43,6 +57,8 @@ class KeyboardRecorder:
         rng: np.random.Generator,
         fps: float | None = None,
         events: EventSource | None = None,
+        guide: Guide | None = None,
+        visitation: np.ndarray | None = None,
     ) -> None:
         self.session = session
         self.task = session.task
@@ -64,6 +80,11 @@ class KeyboardRecorder:
         self.pg = pygame
         self.events = events or pygame.event.get
         self.screen: Any = None  # the window, made on the first frame (its size is the frame's)
+        self.guide, self.visitation = guide, visitation  # μ̂ on the panel's grid (phase_maps)
+        self.panel: Any = None
+        self.start_state: np.ndarray | None = None  # the proposed start shown on the panel
+        self.starts_taken: list[str] = []  # "guided" / "usual" per episode, for tests
+        self.window_size = (0, 0)
 
     # -- the loop -------------------------------------------------------------------------
     def run(self) -> int:
@@ -75,7 +96,7 @@ class KeyboardRecorder:
         self.font = pg.font.Font(None, 22)
         clock = pg.time.Clock()
         try:
-            obs = self.task.reset(self.env, self.rng)
+            obs = self._begin(clock)
             ep = EpisodeBuffer()
             ret = 0.0
             self.screen = None
@@ -85,8 +106,8 @@ class KeyboardRecorder:
                     break
                 if cmd in ("keep", "discard"):
                     if cmd == "keep":
-                        self.session.keep(ep, now=True)
-                    obs, ep, ret = self.task.reset(self.env, self.rng), EpisodeBuffer(), 0.0
+                        self._kept(ep)
+                    obs, ep, ret = self._begin(clock), EpisodeBuffer(), 0.0
                     continue
                 key_action = self.keymap.action(self.held)
                 self.actions_taken.append(key_action)
@@ -104,15 +125,65 @@ class KeyboardRecorder:
                     choice = self._end_screen(ep, ret, clock)
                     if choice == "discard":
                         self.session.discard_last()
+                    else:
+                        self._learn(ep)
                     if choice == "stop":
                         break
-                    obs, ep, ret = self.task.reset(self.env, self.rng), EpisodeBuffer(), 0.0
+                    if len(self.session.episodes) >= self.episodes:
+                        break
+                    obs, ep, ret = self._begin(clock), EpisodeBuffer(), 0.0
                 if self.fps:
                     clock.tick(self.fps)
+        except _Stop:
+            pass
         finally:
             self.env.close()
             pg.display.quit()
         return len(self.session.episodes)
+
+    def _kept(self, ep: EpisodeBuffer) -> None:
+        self.session.keep(ep, now=True)
+        self._learn(ep)
+
+    def _learn(self, ep: EpisodeBuffer) -> None:
+        """A kept episode is data now: re-judge the guide's gaps, redraw the panel."""
+        if self.guide is not None and len(ep):
+            self.guide.add(np.stack(ep.observations), np.stack(ep.actions))
+            self.panel = None
+
+    def _begin(self, clock) -> np.ndarray:
+        """Start an episode: with a guide that has a gap, offer its start state first."""
+        gap = self.guide.peek() if self.guide is not None else None
+        if gap is None:
+            self.start_state = None
+            return self.task.reset(self.env, self.rng)
+        from nopg_cli.tasks.base import StartsAt, require
+
+        self.start_state = gap.state
+        self.panel = None
+        obs = require(self.task, StartsAt).start_at(self.env, self.rng, gap.state)
+        self.held.clear()
+        prompt = "guided start (yellow ring): Enter / g start here,  u usual start"
+        while True:
+            self._draw(EpisodeBuffer(), 0.0, prompt)
+            for ev in self.events():
+                kind = self._event(ev)
+                if kind == "quit":
+                    raise _Stop
+                if kind is None or not kind[0]:
+                    continue
+                if kind[1] in STOP_KEYS:
+                    raise _Stop
+                if kind[1] in GUIDED_KEYS:
+                    self.guide.next_gap()  # type: ignore[union-attr]
+                    self.starts_taken.append("guided")
+                    return obs
+                if kind[1] in USUAL_KEYS:
+                    self.starts_taken.append("usual")
+                    self.start_state = None
+                    self.panel = None
+                    return self.task.reset(self.env, self.rng)
+            clock.tick(self.fps or 200)
 
     def _poll(self) -> str | None:
         """Handle pending events while driving; returns a command or None."""
@@ -169,19 +240,41 @@ class KeyboardRecorder:
         pg = self.pg
         frame = np.asarray(self.env.render())
         h, w = frame.shape[:2]
+        panel = self._panel()
+        pw = 0 if panel is None else panel.image.shape[1]
+        h = max(h, 0 if panel is None else panel.image.shape[0])
         if self.screen is None:
-            self.screen = pg.display.set_mode((w, h + OVERLAY_HEIGHT))
+            self.window_size = (w + pw, h + OVERLAY_HEIGHT)
+            self.screen = pg.display.set_mode(self.window_size)
         self.screen.fill((20, 20, 28))
         self.screen.blit(pg.surfarray.make_surface(frame.swapaxes(0, 1)), (0, 0))
+        if panel is not None:
+            self.screen.blit(pg.surfarray.make_surface(panel.image.swapaxes(0, 1)), (w, 0))
+            plane = self.task.phase_plane
+            if len(ep) and plane is not None:  # where the car / pole is now
+                c, r = panel.pixel(plane.from_obs(np.stack(ep.next_observations[-1:])))[0]
+                pg.draw.circle(self.screen, (255, 255, 255), (int(w + c), int(r)), 4, 1)
         shown = min(len(self.session.episodes) + 1, self.episodes)
         lines = [
             f"{self.task.name}   episode {shown}/{self.episodes}   step {len(ep)}   "
             f"return {ret:.1f}   noise std {self.noise:g}",
             f"{self.keymap.help}   |   n keep now, r restart, Esc/q stop",
         ]
+        if self.guide is not None:
+            lines[1] += "   |   panel: red unsupported, blue predicted visits, green rollouts"
         if prompt:
             lines.append(prompt)
         for i, text in enumerate(lines):
             colour = (255, 220, 90) if prompt and i == len(lines) - 1 else (230, 230, 230)
             self.screen.blit(self.font.render(text, True, colour), (8, h + 6 + 21 * i))
         pg.display.flip()
+
+    def _panel(self):
+        """The guide's panel, redrawn only after the data or the proposed start changed."""
+        if self.guide is None:
+            return None
+        if self.panel is None:
+            from nopg_cli.record.guide_panel import draw_panel
+
+            self.panel = draw_panel(self.guide, self.task, self.visitation, self.start_state)
+        return self.panel

@@ -218,12 +218,22 @@ class Gridded(SetsState, Protocol):
         ...
 
 
-CapT = TypeVar("CapT", Scripted, SetsState, Gridded)
+@runtime_checkable
+class StartsAt(Protocol):
+    """An env that can be put where it shows a given observation (guided recording)."""
+
+    def start_at(self, env: gym.Env, rng: np.random.Generator, obs: np.ndarray) -> np.ndarray:
+        """Reset ``env`` into a state whose observation is ``obs`` (dS,); returns it."""
+        ...
+
+
+CapT = TypeVar("CapT", Scripted, SetsState, Gridded, StartsAt)
 
 _LACKS = {
     Scripted: "has no scripted demonstrator; try --source random",
     SetsState: "cannot set its state",
     Gridded: "has no grid source; try --source random",
+    StartsAt: "cannot start from a chosen state, so it cannot be guided",
 }
 
 

@@ -56,6 +56,12 @@ class CartPoleTask(Task):
         obs = env.unwrapped.set_state(np.asarray(state, dtype=np.float64))  # type: ignore[attr-defined]
         return np.asarray(obs, dtype=np.float64)
 
+    def start_at(self, env: gym.Env, rng: np.random.Generator, obs: np.ndarray) -> np.ndarray:
+        # The cart's position is neither observed nor limited (the thesis drops the track).
+        env.reset(seed=int(rng.integers(2**31)))
+        theta, x_dot, theta_dot = (float(v) for v in obs)
+        return self.set_state(env, np.array([0.0, theta, x_dot, theta_dot]))
+
     def success(self, terminated: bool, truncated: bool, length: int) -> bool | None:
         return not terminated
 

@@ -45,6 +45,10 @@ class LQRTask(Task):
         obs = env.unwrapped.set_state(np.asarray(state, dtype=np.float64))  # type: ignore[attr-defined]
         return np.asarray(obs, dtype=np.float64)
 
+    def start_at(self, env: gym.Env, rng: np.random.Generator, obs: np.ndarray) -> np.ndarray:
+        env.reset(seed=int(rng.integers(2**31)))
+        return self.set_state(env, obs)
+
     def scripted_policy(self, rng: np.random.Generator) -> Policy:
         """Appendix B's behaviour: per trajectory K = K_init + ε·𝟙𝟙ᵀ with ε ~ N(0, 1)."""
         gain = K_INIT + rng.normal() * np.ones((2, 2))

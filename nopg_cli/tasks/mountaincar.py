@@ -56,6 +56,10 @@ class MountainCarTask(Task):
         env.unwrapped.state = np.asarray(state, dtype=np.float64).copy()  # type: ignore[attr-defined]
         return np.asarray(env.unwrapped.state, dtype=np.float32).astype(np.float64)  # type: ignore[attr-defined]
 
+    def start_at(self, env: gym.Env, rng: np.random.Generator, obs: np.ndarray) -> np.ndarray:
+        env.reset(seed=int(rng.integers(2**31)))
+        return self.set_state(env, obs)
+
     def success(self, terminated: bool, truncated: bool, length: int) -> bool | None:
         return bool(terminated)
 

@@ -64,6 +64,11 @@ class PendulumTask(Task):
         env.reset(seed=int(rng.integers(2**31)))
         return self.set_state(env, np.zeros(2))
 
+    def start_at(self, env: gym.Env, rng: np.random.Generator, obs: np.ndarray) -> np.ndarray:
+        env.reset(seed=int(rng.integers(2**31)))
+        cos, sin, speed = (float(v) for v in obs)
+        return self.set_state(env, np.array([np.arctan2(sin, cos), speed]))
+
     def random_action(self, rng: np.random.Generator, obs: np.ndarray) -> np.ndarray:
         centre = MAX_TORQUE if rng.random() < 0.5 else -MAX_TORQUE
         return np.clip(rng.normal(centre, 0.75, size=1), -MAX_TORQUE, MAX_TORQUE)

@@ -1,0 +1,159 @@
+"""Guided recording: where a policy leaves its data, and recorders that start there."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pygame
+import pytest
+import torch
+
+from nopg_cli.demos import load_demos
+from nopg_cli.fit import FitConfig, run_fit
+from nopg_cli.guide import GAP_U, find_gaps, make_guide, support_model
+from nopg_cli.policy import load_policy, save_policy
+from nopg_cli.record import headless
+from nopg_cli.record.guide_panel import draw_panel
+from nopg_cli.record.keyboard import KeyboardRecorder
+from nopg_cli.record.session import Session
+from nopg_cli.tasks import get_task
+
+
+@pytest.fixture(scope="module")
+def mc_guide_policy(tmp_path_factory):
+    """One scripted mountaincar demonstration, a short fit: a policy that fails somewhere."""
+    task = get_task("mountaincar")
+    demos = headless.in_memory(task, "script", 0, 0.25, episodes=1)
+    pf, _ = run_fit(demos, task, FitConfig(iterations=20, seed=0), progress=False)
+    path = save_policy(tmp_path_factory.mktemp("guide") / "p.pt", pf)
+    return path, load_policy(path), task
+
+
+def test_gaps_are_where_the_policy_first_acts_without_support(mc_guide_policy):
+    _, pf, task = mc_guide_policy
+    guide = make_guide(pf, task, episodes=6, seed=0)
+    assert guide.gaps, "a one-demonstration policy should leave its data somewhere"
+    for g in guide.gaps:
+        u = guide.model.unsupported(guide.paths[g.episode][:-1])
+        if g.u >= GAP_U:  # the first state over the threshold, none before it
+            assert u[g.step] >= GAP_U and (u[: g.step] < GAP_U).all()
+        else:  # a failed rollout that never left the data: where it ended up
+            assert g.failed and g.step == len(u) - 1
+    keys = [(not g.failed, g.step) for g in guide.gaps]
+    assert keys == sorted(keys)
+
+
+def test_data_where_the_policy_acts_closes_its_gaps(mc_guide_policy):
+    """The policy's own (state, action) along its rollouts, counted as data, leave only
+    the failed rollouts' end states as gaps."""
+    _, pf, task = mc_guide_policy
+    guide = make_guide(pf, task, episodes=4, seed=1)
+    states = np.concatenate([p[:-1] for p in guide.paths])
+    with torch.no_grad():
+        actions = pf.net(torch.as_tensor(states)).numpy()
+    before = [g for g in guide.gaps if g.u >= GAP_U]
+    guide.add(states, actions)
+    assert before
+    assert all(g.u < GAP_U and g.failed for g in guide.gaps)
+    assert guide.model.unsupported(states).max() < GAP_U
+
+
+def test_next_gap_spreads_the_starts(mc_guide_policy):
+    _, pf, task = mc_guide_policy
+    guide = make_guide(pf, task, episodes=4, seed=0)
+    used = [guide.next_gap().episode for _ in range(len(guide.gaps))]
+    assert sorted(used) == sorted(g.episode for g in guide.gaps)
+
+
+def test_no_gap_without_failure_or_departure(mc_guide_policy):
+    _, pf, _ = mc_guide_policy
+    model = support_model(pf)
+    path = model.states[:5]  # demonstration states with the policy's action: maybe supported
+    u = model.unsupported(path[:-1])
+    gaps = find_gaps(model, [path], [False])
+    assert bool(gaps) == bool((u >= GAP_U).any())
+
+
+@pytest.mark.parametrize("source", ["script", "random"])
+def test_guided_sources_start_at_the_proposed_states(mc_guide_policy, source):
+    _, pf, task = mc_guide_policy
+    guide = make_guide(pf, task, episodes=4, seed=0)
+    taken, propose = [], guide.next_gap
+
+    def logged():
+        taken.append(propose())
+        return taken[-1]
+
+    guide.next_gap = logged  # type: ignore[method-assign]
+    rng = np.random.default_rng(3)
+    if source == "script":
+        eps = list(headless.script_episodes(task, 2, 0.25, rng, guide))
+    else:
+        task = dataclasses.replace(task, random_reset_every=50)
+        eps = list(headless.random_episodes(task, 100, 0.0, rng, guide))
+    assert len(taken) >= len(eps) >= 2
+    for ep, gap in zip(eps, taken, strict=False):
+        assert np.abs(ep.observations[0] - gap.state).max() < 1e-6  # float32 state
+
+
+def test_cli_guided_recording(mc_guide_policy, tmp_path, cli):
+    path, _, _ = mc_guide_policy
+    out = tmp_path / "g.npz"
+    r = cli("record", "mountaincar", "--source", "script", "--episodes", "1", "--seed", "2",
+            "--guide", path, "--out", out)  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert "leave its data" in r.output
+    demos = load_demos(out)
+    assert demos.metadata["guided_by"] == path.name
+
+
+def test_cli_guide_errors(mc_guide_policy, tmp_path, cli):
+    path, _, _ = mc_guide_policy
+    for args, words in [
+        (("mountaincar", "--source", "grid", "--guide", path), "not grid"),
+        (("pendulum", "--source", "random", "--guide", path), "for task 'mountaincar'"),
+        (("mountaincar", "--source", "script", "--guide", tmp_path / "none.pt"), "no such"),
+    ]:
+        r = cli("record", *args, "--out", tmp_path / "x.npz")
+        assert r.exit_code == 2, r.output
+        assert words in r.output and "Traceback" not in r.output
+        assert not (tmp_path / "x.npz").exists()
+
+
+def test_panel_marks_the_start_and_the_unsupported_region(mc_guide_policy):
+    _, pf, task = mc_guide_policy
+    guide = make_guide(pf, task, episodes=4, seed=0)
+    start = guide.gaps[0].state
+    panel = draw_panel(guide, task, start=start)
+    assert panel is not None and panel.image.shape == (320, 320, 3)
+    yellow = (panel.image == np.array([255, 220, 60], dtype=np.uint8)).all(-1)
+    rows, cols = np.nonzero(yellow)
+    c, r = panel.pixel(task.phase_plane.from_obs(start[None, :]))[0]
+    assert abs(cols.mean() - c) < 2 and abs(rows.mean() - r) < 2
+    # Far from every demonstration (top-left corner: x = −1.2, full speed right) is red.
+    assert panel.image[2, 2, 0] > 150 and panel.image[2, 2, 1] < 80
+
+
+def key(name: int) -> list[pygame.event.Event]:
+    return [pygame.event.Event(pygame.KEYDOWN, key=name)]
+
+
+@pytest.mark.parametrize("choice, expect", [(pygame.K_RETURN, "guided"), (pygame.K_u, "usual")])
+def test_keyboard_offers_the_guided_start(mc_guide_policy, tmp_path, choice, expect):
+    _, pf, task = mc_guide_policy
+    guide = make_guide(pf, task, episodes=4, seed=0)
+    gap = guide.peek()
+    task = dataclasses.replace(task, horizon=20)
+    session = Session(task, tmp_path / "k.npz", force=False, source="keyboard",
+                      action_noise_std=0.0, seed=0, fps=0.0)  # fmt: skip
+    plan = {0: key(choice), 25: key(pygame.K_n)}
+    calls = iter(range(10_000))
+    rec = KeyboardRecorder(session, episodes=1, noise=0.0, rng=np.random.default_rng(0), fps=0,
+                           events=lambda: plan.get(next(calls), []), guide=guide)  # fmt: skip
+    assert rec.run() == 1
+    assert rec.starts_taken == [expect]
+    first = load_demos(tmp_path / "k.npz").observations[0]
+    at_gap = np.abs(first - gap.state).max() < 1e-6
+    assert at_gap == (expect == "guided")
+    assert rec.window_size[0] == 600 + 320  # the env's frame and the panel beside it
