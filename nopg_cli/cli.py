@@ -182,6 +182,12 @@ class TaskListHelp(click.Command):
     help="A policy file: start each episode where that policy's rollouts leave its data "
     "(script, random; keyboard: a panel shows where and Enter accepts the start).",
 )
+@click.option(
+    "--policy-drives",
+    is_flag=True,
+    help="Keyboard with --guide: the guide policy drives each episode until an arrow key "
+    "takes over; the file counts the policy's steps per episode (metadata policy_steps).",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
 @user_errors
 def record(
@@ -195,6 +201,7 @@ def record(
     out: Path | None,
     fps: float | None,
     guide_path: Path | None,
+    policy_drives: bool,
     force: bool,
 ) -> None:
     """Record demonstrations of TASK into one .npz, rewritten after every finished episode.
@@ -223,6 +230,10 @@ def record(
             shape = headless.parse_grid(grid_spec)
         except ValueError as e:
             raise NopgError(str(e)) from None
+    if source == "keyboard":
+        _require_display()  # before the guide's rollouts: they take a few seconds
+    if policy_drives and (guide_path is None or source != "keyboard"):
+        raise NopgError("--policy-drives needs --guide POLICY and the keyboard source")
     if guide_path is not None and source == "grid":
         raise NopgError("--guide is for the keyboard, script and random sources, not grid")
     if guide_path is not None and guide_path.resolve() == out.resolve():
@@ -241,7 +252,9 @@ def record(
     )
     guide = None if guide_path is None else _load_guide(guide_path, t, seed)
     try:
-        _run_source(session, source, episodes, samples, shape, noise, rng, fps, guide)
+        _run_source(
+            session, source, episodes, samples, shape, noise, rng, fps, guide, policy_drives
+        )
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)
     with deferred_signals():  # a second Ctrl+C waits for the last episodes to reach the disk
@@ -262,6 +275,7 @@ def _run_source(
     rng: np.random.Generator,
     fps: float | None,
     guide: Any = None,
+    policy_drives: bool = False,
 ) -> None:
     """Record from ``source`` into ``session`` until its budget (or the person) says stop."""
     from nopg_cli.record import headless
@@ -269,7 +283,6 @@ def _run_source(
     if source == "keyboard":
         from nopg_cli.record.keyboard import KeyboardRecorder
 
-        _require_display()
         visitation = None
         if guide is not None:
             from nopg_cli.evaluate import phase_maps
@@ -278,7 +291,7 @@ def _run_source(
             visitation = None if maps is None else maps.distribution
         KeyboardRecorder(
             session, episodes=episodes, noise=noise, rng=rng, fps=fps, guide=guide,
-            visitation=visitation,
+            visitation=visitation, policy_drives=policy_drives,
         ).run()  # fmt: skip
     else:
         eps = headless.source_episodes(

@@ -175,6 +175,9 @@ class EpisodeBuffer:
     next_observations: list[np.ndarray] = field(default_factory=list)
     terminated: list[bool] = field(default_factory=list)
     truncated: list[bool] = field(default_factory=list)
+    # Leading transitions a policy drove before the person took over (``record --guide
+    # --policy-drives``); the file lists them per episode as metadata "policy_steps".
+    policy_steps: int = 0
 
     def add(self, obs: Any, action: Any, reward: float, next_obs: Any, term: bool, trunc: bool):
         self.observations.append(np.asarray(obs, dtype=np.float64).reshape(-1))
@@ -235,6 +238,10 @@ def from_episodes(episodes: Sequence[EpisodeBuffer], metadata: dict[str, Any]) -
     def cat(name: str) -> np.ndarray:
         return np.concatenate([np.asarray(getattr(e, name)) for e in eps])
 
+    meta = dict(metadata)
+    if any(e.policy_steps for e in eps):
+        meta["policy_steps"] = [e.policy_steps for e in eps]
+
     return Demos(
         observations=np.stack([o for e in eps for o in e.observations]),
         actions=np.stack([a for e in eps for a in e.actions]),
@@ -243,7 +250,7 @@ def from_episodes(episodes: Sequence[EpisodeBuffer], metadata: dict[str, Any]) -
         terminated=cat("terminated").astype(bool),
         truncated=cat("truncated").astype(bool),
         episode=np.concatenate([np.full(len(e), i, dtype=np.int64) for i, e in enumerate(eps)]),
-        metadata=dict(metadata),
+        metadata=meta,
     )
 
 
@@ -448,6 +455,26 @@ def validate(demos: Demos, path: str | Path | None = None) -> None:
             "following observation of the same episode",
             path,
         )
+    _check_policy_steps(demos, path)
+
+
+def _check_policy_steps(demos: Demos, path: str | Path | None) -> None:
+    """metadata "policy_steps", where present: one count per episode, within its length."""
+    steps = demos.metadata.get("policy_steps")
+    if steps is None:
+        return
+    lengths = demos.episode_lengths()
+    if (
+        not isinstance(steps, list)
+        or len(steps) != len(lengths)
+        or not all(isinstance(k, int) and not isinstance(k, bool) for k in steps)
+        or not all(0 <= k <= n for k, n in zip(steps, lengths, strict=True))
+    ):
+        raise NopgError(
+            "metadata 'policy_steps' must list, per episode, how many of its first steps "
+            "the policy drove (0 to the episode's length)",
+            path,
+        )
 
 
 def load_many(paths: Sequence[str | Path]) -> Demos:
@@ -503,4 +530,8 @@ def merge_demos(parts: Sequence[Demos]) -> Demos:
     merged["episode"] = np.concatenate(episodes)
     meta = dict(first.metadata)
     meta["merged_from"] = [dict(p.metadata, file=p.files[0], n=p.n) for p in parts]
+    steps = [k for p in parts for k in p.metadata.get("policy_steps", [0] * p.n_episodes)]
+    meta.pop("policy_steps", None)  # the first file's list: one count per *its* episodes
+    if any(steps):
+        meta["policy_steps"] = steps
     return Demos(**merged, metadata=meta, files=tuple(f for p in parts for f in p.files))

@@ -157,3 +157,50 @@ def test_keyboard_offers_the_guided_start(mc_guide_policy, tmp_path, choice, exp
     at_gap = np.abs(first - gap.state).max() < 1e-6
     assert at_gap == (expect == "guided")
     assert rec.window_size[0] == 600 + 320  # the env's frame and the panel beside it
+
+
+def test_keyboard_takeover_is_recorded(mc_guide_policy, tmp_path):
+    """--policy-drives: the policy acts until an arrow key is pressed; the file says how
+    many of the episode's first steps were the policy's, and those are its actions."""
+    _, pf, task = mc_guide_policy
+    guide = make_guide(pf, task, episodes=4, seed=0)
+    session = Session(task, tmp_path / "t.npz", force=False, source="keyboard",
+                      action_noise_std=0.0, seed=0, fps=0.0)  # fmt: skip
+    plan = {0: key(pygame.K_RETURN), 10: key(pygame.K_RIGHT), 15: key(pygame.K_n)}
+    calls = iter(range(10_000))
+    rec = KeyboardRecorder(session, episodes=1, noise=0.0, rng=np.random.default_rng(0), fps=0,
+                           events=lambda: plan.get(next(calls), []), guide=guide,
+                           policy_drives=True)  # fmt: skip
+    assert rec.run() == 1
+    d = load_demos(tmp_path / "t.npz")
+    (steps,) = d.metadata["policy_steps"]
+    assert steps == 9 and d.n == 14
+    with torch.no_grad():
+        own = pf.net(torch.as_tensor(d.observations[:steps])).numpy()
+    np.testing.assert_allclose(d.actions[:steps], np.clip(own, -1, 1))
+    assert (d.actions[steps:] == 1.0).all()
+
+
+def test_policy_steps_survive_merging_and_are_checked(tmp_path, raw_npz):
+    from nopg_cli.demos import EpisodeBuffer, from_episodes, merge_demos, save_demos
+    from nopg_cli.errors import NopgError
+    from nopg_cli.record.session import session_metadata
+
+    task = get_task("mountaincar")
+    rng = np.random.default_rng(0)
+    eps = list(headless.script_episodes(task, 2, 0.25, rng))
+    eps[1].policy_steps = 5
+    meta = session_metadata(task, source="keyboard", action_noise_std=0.0, seed=0, fps=0.0)
+    a = save_demos(tmp_path / "a.npz", from_episodes(eps, meta))
+    b = save_demos(tmp_path / "b.npz", from_episodes(eps[:1], meta))
+    merged = merge_demos([load_demos(b), load_demos(a)])
+    assert merged.metadata["policy_steps"] == [0, 0, 5]
+    bad = from_episodes(eps, meta)
+    for wrong in ([5], [0, 10_000], [0, -1], "5", [0, 2.5]):
+        bad.metadata["policy_steps"] = wrong
+        with pytest.raises(NopgError, match="policy_steps"):
+            save_demos(tmp_path / "bad.npz", bad, overwrite=True)
+        path = raw_npz(tmp_path / "bad.npz", bad.arrays(), bad.metadata)
+        with pytest.raises(NopgError, match="policy_steps"):
+            load_demos(path)
+    assert EpisodeBuffer().policy_steps == 0

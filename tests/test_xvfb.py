@@ -52,7 +52,7 @@ def display(tmp_path):
     fd_file = tmp_path / "display"
     with open(fd_file, "w") as fh:
         xvfb = subprocess.Popen(
-            ["Xvfb", "-displayfd", "1", "-screen", "0", "800x600x24", "-nolisten", "tcp"],
+            ["Xvfb", "-displayfd", "1", "-screen", "0", "1280x800x24", "-nolisten", "tcp"],
             stdout=fh,
             stderr=subprocess.DEVNULL,
         )
@@ -88,8 +88,8 @@ def _find_window(display: str, title: str) -> str:
     return ""
 
 
-def _focus_recorder(display: str, proc: subprocess.Popen) -> None:
-    """Wait for the recorder's window, then give it the keyboard."""
+def _focus_recorder(display: str, proc: subprocess.Popen) -> str:
+    """Wait for the recorder's window, then give it the keyboard; returns its id."""
     window = _wait(
         f"a window titled {WINDOW_TITLE!r}",
         lambda: proc.poll() is None and _find_window(display, WINDOW_TITLE),
@@ -98,6 +98,7 @@ def _focus_recorder(display: str, proc: subprocess.Popen) -> None:
     # xdotool's real (XTEST) key events reach it.
     _xdotool(display, "mousemove", "--window", window, "100", "100")
     _xdotool(display, "windowfocus", "--sync", window)
+    return window
 
 
 def test_record_in_a_real_window(tmp_path, display, nopg_process):
@@ -194,3 +195,57 @@ def test_keyboard_recording_survives_signals(tmp_path, display, nopg_process, si
         assert proc.returncode == 0, stderr.decode()
         assert f"wrote {out}: 1 episodes" in stdout.decode()
     assert not list(tmp_path.glob(".*partial*")) or sig == "SIGKILL"
+
+
+def test_guided_recording_in_a_real_window(tmp_path, display, nopg_process):
+    """--guide --policy-drives in a real window: the panel is drawn (screenshot in
+    test-artifacts), Enter starts at the proposed state, the policy drives until Right
+    takes over, and the file says where."""
+    import pygame
+
+    from nopg_cli.fit import FitConfig, run_fit
+    from nopg_cli.guide import make_guide
+    from nopg_cli.policy import save_policy
+    from nopg_cli.record.headless import in_memory
+    from nopg_cli.tasks import get_task
+
+    task = get_task("mountaincar")
+    pf, _ = run_fit(in_memory(task, "script", 0, 0.25, episodes=1), task,
+                    FitConfig(iterations=20, seed=0), progress=False)  # fmt: skip
+    policy = save_policy(tmp_path / "p.pt", pf)
+    proposed = make_guide(pf, task, seed=0).peek()  # what the recorder, seed 0, proposes
+    assert proposed is not None
+    out = tmp_path / "guided.npz"
+    argv, env = nopg_process("record", "mountaincar", "--episodes", "1", "--noise", "0",
+                             "--seed", "0", "--guide", policy, "--policy-drives", "--out", out,
+                             DISPLAY=display, SDL_VIDEODRIVER="x11")  # fmt: skip
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        window = _focus_recorder(display, proc)
+        time.sleep(0.5)
+        ARTIFACTS.mkdir(exist_ok=True)
+        shot = ARTIFACTS / "xvfb-record-guided.png"
+        subprocess.run(["import", "-display", display, "-window", window, str(shot)],
+                       check=True, timeout=30)  # fmt: skip
+        _xdotool(display, "key", "Return")  # start where the guide proposes
+        time.sleep(1.0)  # the policy drives
+        _xdotool(display, "keydown", "Right")  # take over
+        time.sleep(0.5)
+        _xdotool(display, "keyup", "Right")
+        _xdotool(display, "key", "n")
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, stderr.decode()
+    d = load_demos(out)
+    assert d.metadata["guided_by"] == "p.pt"
+    np.testing.assert_allclose(d.observations[0], proposed.state, atol=1e-6)
+    (steps,) = d.metadata["policy_steps"]
+    assert 1 <= steps < d.n
+    assert (d.actions[steps : steps + 3] == 1.0).all()  # Right from the takeover on
+    image = pygame.surfarray.array3d(pygame.image.load(str(shot))).swapaxes(0, 1)
+    panel = image[:320, 600:920]  # beside the 600-pixel env frame
+    ring = (np.abs(panel.astype(int) - [255, 220, 60]).sum(-1) < 30).sum()
+    assert ring > 20, "no proposed-start ring on the panel"

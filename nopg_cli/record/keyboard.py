@@ -33,6 +33,11 @@ KEEP_KEYS = {"right", "n"}
 DISCARD_KEYS = {"left", "r"}
 STOP_KEYS = {"escape", "q"}
 GUIDED_KEYS = {"return", "enter", "g"}
+PANEL_LEGEND = (
+    "red: the policy acts without data",
+    "blue: predicted visits, green: rollouts",
+    "grey: demonstrations, ring: start",
+)
 USUAL_KEYS = {"u"}
 OVERLAY_HEIGHT = 72
 WINDOW_TITLE = "nopg record"
@@ -59,6 +64,7 @@ class KeyboardRecorder:
         events: EventSource | None = None,
         guide: Guide | None = None,
         visitation: np.ndarray | None = None,
+        policy_drives: bool = False,
     ) -> None:
         self.session = session
         self.task = session.task
@@ -85,6 +91,15 @@ class KeyboardRecorder:
         self.start_state: np.ndarray | None = None  # the proposed start shown on the panel
         self.starts_taken: list[str] = []  # "guided" / "usual" per episode, for tests
         self.window_size = (0, 0)
+        # DAgger by keyboard: the guide's policy drives each episode until any key of the
+        # keymap is pressed; from then on the person does (``EpisodeBuffer.policy_steps``).
+        self.policy_drives = policy_drives and guide is not None
+        self.policy_driving = False
+        self.bound_keys = {name for name, _ in self.keymap.bindings}
+        if self.policy_drives:
+            from nopg_cli.evaluate import policy_actions
+
+            self.policy_act = policy_actions(guide.model.pf.net)  # type: ignore[union-attr]
 
     # -- the loop -------------------------------------------------------------------------
     def run(self) -> int:
@@ -107,9 +122,15 @@ class KeyboardRecorder:
                 if cmd in ("keep", "discard"):
                     if cmd == "keep":
                         self._kept(ep)
+                    if len(self.session.episodes) >= self.episodes:
+                        break
                     obs, ep, ret = self._begin(clock), EpisodeBuffer(), 0.0
                     continue
                 key_action = self.keymap.action(self.held)
+                if self.policy_driving and self.held & self.bound_keys:
+                    self.policy_driving = False  # the person takes over for good
+                if self.policy_driving:
+                    key_action = np.clip(self.policy_act(obs), self.low, self.high)
                 self.actions_taken.append(key_action)
                 action = noisy(key_action, self.noise, self.rng, self.low, self.high)
                 nxt, reward, term, trunc, _ = self.env.step(
@@ -117,6 +138,8 @@ class KeyboardRecorder:
                 )
                 nxt = np.asarray(nxt, dtype=np.float64)
                 ep.add(obs, action, float(reward), nxt, term, trunc)
+                if self.policy_driving:
+                    ep.policy_steps = len(ep)
                 obs, ret = nxt, ret + float(reward)
                 self._draw(ep, ret, None)
                 if term or trunc:
@@ -153,6 +176,7 @@ class KeyboardRecorder:
 
     def _begin(self, clock) -> np.ndarray:
         """Start an episode: with a guide that has a gap, offer its start state first."""
+        self.policy_driving = self.policy_drives
         gap = self.guide.peek() if self.guide is not None else None
         if gap is None:
             self.start_state = None
@@ -242,7 +266,7 @@ class KeyboardRecorder:
         h, w = frame.shape[:2]
         panel = self._panel()
         pw = 0 if panel is None else panel.image.shape[1]
-        h = max(h, 0 if panel is None else panel.image.shape[0])
+        h = max(h, 0 if panel is None else panel.image.shape[0] + 18 * (len(PANEL_LEGEND) + 1) + 8)
         if self.screen is None:
             self.window_size = (w + pw, h + OVERLAY_HEIGHT)
             self.screen = pg.display.set_mode(self.window_size)
@@ -251,7 +275,12 @@ class KeyboardRecorder:
         if panel is not None:
             self.screen.blit(pg.surfarray.make_surface(panel.image.swapaxes(0, 1)), (w, 0))
             plane = self.task.phase_plane
-            if len(ep) and plane is not None:  # where the car / pole is now
+            assert plane is not None  # a panel implies a plane
+            (lu, *_), (lv, *_) = plane.axes
+            for i, text in enumerate((*PANEL_LEGEND, f"axes: {lu} to the right, {lv} up")):
+                y = panel.image.shape[0] + 4 + 18 * i
+                self.screen.blit(self.font.render(text, True, (200, 200, 200)), (w + 8, y))
+            if len(ep):  # where the car / pole is now
                 c, r = panel.pixel(plane.from_obs(np.stack(ep.next_observations[-1:])))[0]
                 pg.draw.circle(self.screen, (255, 255, 255), (int(w + c), int(r)), 4, 1)
         shown = min(len(self.session.episodes) + 1, self.episodes)
@@ -260,8 +289,8 @@ class KeyboardRecorder:
             f"return {ret:.1f}   noise std {self.noise:g}",
             f"{self.keymap.help}   |   n keep now, r restart, Esc/q stop",
         ]
-        if self.guide is not None:
-            lines[1] += "   |   panel: red unsupported, blue predicted visits, green rollouts"
+        if self.policy_driving and not prompt:
+            lines.append("the policy drives: press an arrow key to take over")
         if prompt:
             lines.append(prompt)
         for i, text in enumerate(lines):
