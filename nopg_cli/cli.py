@@ -656,11 +656,23 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
     help="Comma-separated action bandwidths of the support measure  [default: CV's, "
     "before widening]",
 )
+@click.option(
+    "--refit",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="A policy fitted before (e.g. on some of these files): continue from its weights "
+    "where the model rates them above a fresh start, and say what changed.",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing policy file.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
 def fit(
-    files: tuple[Path, ...], out: Path | None, force: bool, quiet: bool, **options: Any
+    files: tuple[Path, ...],
+    out: Path | None,
+    refit: Path | None,
+    force: bool,
+    quiet: bool,
+    **options: Any,
 ) -> None:
     """Learn a policy from demonstration FILES (one task; minari:ID for a local Minari
     dataset) with NOPG.
@@ -678,8 +690,9 @@ def fit(
     task = get_task(demos.task)
     variant = options["variant"]
     out = out or Path("policies") / f"{task.name.replace('/', '_')}-nopg-{variant}.pt"
-    refuse_own_input(out, files)
+    refuse_own_input(out, (*files, *([refit] if refit else [])))
     refuse_existing(out, force)
+    previous = None if refit is None else _previous_policy(refit, task.name)
     check_writable(out)  # before minutes of fitting, not after
     if options["device"] == "cuda":
         import torch
@@ -688,18 +701,63 @@ def fit(
             raise NopgError("--device cuda: no CUDA device is available")
     cfg = _fit_config(options)
     try:
-        pf, state = run_fit(demos, task, cfg, progress=not quiet)
+        pf, state = run_fit(
+            demos,
+            task,
+            cfg,
+            progress=not quiet,
+            previous=None if previous is None else previous.net,
+        )
     except KeyboardInterrupt:
         click.echo("interrupted before the first policy update: nothing to save", err=True)
         sys.exit(130)
     save_fitted(out, pf, overwrite=force)
     click.echo(_fit_summary(out, pf.metadata))
+    if previous is not None and refit is not None:
+        click.echo(_refit_summary(refit, previous.metadata, pf.metadata))
     for line in pf.metadata.warnings:
         click.echo(f"warning: {', '.join(map(str, files))}: {line}", err=True)
     if state.stop_reason:
         click.echo(f"stopped early: {state.stop_reason}; saved the last good policy", err=True)
         if state.stop_reason != "interrupted":
             sys.exit(1)
+
+
+def _previous_policy(path: Path, task: str) -> Any:
+    """``--refit``'s policy file, checked to be of ``task``."""
+    from nopg_cli.policy import load_policy
+
+    pf = load_policy(path, need_model=False)
+    if pf.metadata.task != task:
+        raise NopgError(f"--refit: a policy for task {pf.metadata.task!r}, not {task!r}", path)
+    return pf
+
+
+def _refit_summary(path: Path, old: PolicyMetadata, new: PolicyMetadata) -> str:
+    """What ``--refit`` changed: the start kept, Ĵ (and where it lies between the worst and
+    the best return each model's data allow), the supported share, the data."""
+    tried = (new.selection or {}).get("starts_tried", {})
+    kept = "previous" in tried and "previous_rejected" not in tried
+    how = "continued from its weights" if kept else "a fresh start rated higher than its weights"
+
+    def standing(m: PolicyMetadata) -> str:
+        sp = m.support
+        if m.j_hat is None:
+            return "J_hat ?"
+        out = f"J_hat {m.j_hat:.4g}"
+        if sp is not None and sp.top_value is not None and sp.top_value != sp.halt_value:
+            share = (m.j_hat - sp.halt_value) / (sp.top_value - sp.halt_value)
+            out += f" ({int(round(100 * share))}% of the way from the worst return to the best)"
+        return out
+
+    def supported(m: PolicyMetadata) -> str:
+        off = None if m.support is None else m.support.off_data
+        return "?" if off is None else f"{100 * (1 - off):.0f}%"
+
+    return (
+        f"refit of {path.name} ({how}): {standing(old)} -> {standing(new)}; predicted "
+        f"visits supported {supported(old)} -> {supported(new)}; transitions {old.n} -> {new.n}"
+    )
 
 
 def _fit_summary(out: Path, m: PolicyMetadata) -> str:

@@ -560,26 +560,53 @@ class AscentGuard:
         return False
 
 
-def choose_start(up: Updater, demos: Demos, cfg: FitConfig) -> dict[str, float]:
-    """Set the policy's initial parameters (``FitConfig.init``); the Ĵ of each start tried."""
+def choose_start(
+    up: Updater, demos: Demos, cfg: FitConfig, previous: PolicyNet | None = None
+) -> dict[str, float]:
+    """Set the policy's initial parameters (``FitConfig.init``); the Ĵ of each start tried.
+
+    ``previous`` (``fit --refit``): a policy fitted before, on part of these data; it is
+    one more start, kept when the model rates it at least as high as the others (else
+    the dict says ``previous_rejected``)."""
     use_bc = cfg.init == "bc" or (cfg.init == "auto" and cfg.pessimism > 0)
-    if not use_bc:
+    if not use_bc and previous is None:
         return {}
-    tried = {}
-    if cfg.init == "auto":
-        tried["random"] = up.evaluate(up.model.next_nb.k, grad=False).j_hat
-        random_start = copy_state(up.net)
-    clone_actions(up.net, demos.observations, demos.actions, cfg.clone_steps, seed=cfg.seed)
-    if cfg.init == "auto":
-        tried["bc"] = up.evaluate(up.model.next_nb.k, grad=False).j_hat
-        if not tried["bc"] >= tried["random"]:  # NaN-safe: a NaN clone loses
-            up.net.load_state_dict(random_start)
+    tried: dict[str, float] = {}
+    if use_bc:
+        if cfg.init == "auto":
+            tried["random"] = up.evaluate(up.model.next_nb.k, grad=False).j_hat
+            random_start = copy_state(up.net)
+        clone_actions(up.net, demos.observations, demos.actions, cfg.clone_steps, seed=cfg.seed)
+        if cfg.init == "auto":
+            tried["bc"] = up.evaluate(up.model.next_nb.k, grad=False).j_hat
+            if not tried["bc"] >= tried["random"]:  # NaN-safe: a NaN clone loses
+                up.net.load_state_dict(random_start)
+    if previous is not None:
+        best = max(tried.values(), default=-math.inf)
+        if not tried:
+            best = up.evaluate(up.model.next_nb.k, grad=False).j_hat
+        fresh = copy_state(up.net)
+        continue_from(up.net, previous)
+        tried["previous"] = up.evaluate(up.model.next_nb.k, grad=False).j_hat
+        if not tried["previous"] >= best:
+            up.net.load_state_dict(fresh)
+            tried["previous_rejected"] = 1.0
     up.restart(cfg.lr)
     return tried
 
 
+def continue_from(net: PolicyNet, previous: PolicyNet) -> None:
+    """Copy ``previous``'s weights and input scaling into ``net`` (its action range stays
+    the new data's), or ``NopgError`` where the two networks differ in shape."""
+    own = net.state_dict()
+    theirs = {k: v for k, v in previous.state_dict().items() if k not in ("centre", "half_range")}
+    if any(k not in own or own[k].shape != v.shape for k, v in theirs.items()):
+        raise NopgError("--refit: that policy's network has another shape or variant")
+    net.load_state_dict({**own, **{k: v.to(own[k].dtype) for k, v in theirs.items()}})
+
+
 def optimise(
-    prep: Prepared, cfg: FitConfig, progress: bool, desc: str
+    prep: Prepared, cfg: FitConfig, progress: bool, desc: str, previous: PolicyNet | None = None
 ) -> tuple[Updater, FitState, int, Evaluation, dict[str, Any]]:
     """Adam on one model's Ĵ from ``choose_start``'s policy. Returns the updater (its net
     holding the policy to keep), the loop's state, the final k, that policy's evaluation
@@ -590,7 +617,7 @@ def optimise(
     net = make_policy(cfg.variant, prep.data.observations, low, high, cfg.seed)
     up = Updater(prep, net, cfg)
     t0 = time.perf_counter()
-    info: dict[str, Any] = {"starts_tried": choose_start(up, prep.data, cfg)}
+    info: dict[str, Any] = {"starts_tried": choose_start(up, prep.data, cfg, previous)}
     info["truncation_bound"] = {"initial": up.bound()}
     first = up.evaluate(up.model.next_nb.k, grad=False, rows=cfg.k is None)
     if cfg.k is None:
@@ -718,9 +745,15 @@ def _rival(
 
 
 def run_fit(
-    demos: Demos, task: Task, cfg: FitConfig, *, progress: bool = True
+    demos: Demos,
+    task: Task,
+    cfg: FitConfig,
+    *,
+    progress: bool = True,
+    previous: PolicyNet | None = None,
 ) -> tuple[PolicyFile, FitState]:
     """Fit a policy; Ctrl+C or a NaN stops early and keeps the last good policy.
+    ``previous``: a policy to continue from where the model rates it best (``choose_start``).
 
     With pessimism > 0 and ``cfg.rival``, Eq. 34's model is fitted too, from its own random
     start, and its policy is kept instead when the *pessimistic* model rates it higher: the
@@ -734,7 +767,7 @@ def run_fit(
     low, high = prep.action_low, prep.action_high
     desc = "nopg fit" if cfg.pessimism == 0 or not cfg.rival else "nopg fit, pessimistic"
     t_prep = time.perf_counter()
-    up, state, k, final, info = optimise(prep, cfg, progress, desc)
+    up, state, k, final, info = optimise(prep, cfg, progress, desc, previous)
     spent = {key: info.pop(key) for key in ("start_s", "updates_s")}
     solves = info.pop("solves")
     (up, state, k, final, info), solves = _restarts(

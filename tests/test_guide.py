@@ -204,3 +204,43 @@ def test_policy_steps_survive_merging_and_are_checked(tmp_path, raw_npz):
         with pytest.raises(NopgError, match="policy_steps"):
             load_demos(path)
     assert EpisodeBuffer().policy_steps == 0
+
+
+def test_refit_continues_from_the_previous_policy(tmp_path, cli):
+    """On the data it was fitted on, the previous policy is the best start the model has
+    (its own optimum): the refit keeps it, Ĵ does not fall, and the output says so."""
+
+    data = tmp_path / "d.npz"
+    r = cli("record", "mountaincar", "--source", "script", "--episodes", "1", "--seed", "1",
+            "--out", data)  # fmt: skip
+    path = tmp_path / "p.pt"
+    r = cli("fit", data, "--iterations", "20", "--out", path, "--quiet")
+    pf = load_policy(path)
+    out = tmp_path / "again.pt"
+    r = cli("fit", data, "--refit", path, "--iterations", "5", "--out", out, "--quiet")
+    assert r.exit_code == 0, r.output
+    assert "refit of p.pt (continued from its weights)" in r.output
+    again = load_policy(out)
+    assert again.metadata.selection["starts_tried"]["previous"] >= pf.metadata.j_hat - 1e-6
+    assert again.metadata.j_hat >= pf.metadata.j_hat - 1e-6
+    assert pf.metadata.j_hat > -99  # data that can rank policies: the test means something
+
+
+def test_refit_refuses_to_overwrite_its_policy_or_mix_tasks(mc_guide_policy, tmp_path, cli):
+    path, _, _ = mc_guide_policy
+    before = path.read_bytes()
+    mc = save_demos_for(tmp_path, "mountaincar")
+    r = cli("fit", mc, "--refit", path, "--out", path, "--force")
+    assert r.exit_code == 2 and "input" in r.output and path.read_bytes() == before
+    pend = save_demos_for(tmp_path, "pendulum")
+    r = cli("fit", pend, "--refit", path, "--out", tmp_path / "x.pt")
+    assert r.exit_code == 2 and "for task 'mountaincar'" in r.output
+    assert not (tmp_path / "x.pt").exists()
+
+
+def save_demos_for(tmp_path, name):
+    from nopg_cli.demos import save_demos
+
+    task = get_task(name)
+    demos = headless.in_memory(task, "random", 0, 0.0, samples=60)
+    return save_demos(tmp_path / f"{name}.npz", demos)
