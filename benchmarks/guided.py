@@ -6,8 +6,9 @@ Each cell is one seed of one experiment and one arm, run as the loop a user live
 record a small start, then round after round fit (NOPG-D, ``FitConfig`` defaults), run
 ``nopg eval``'s rollouts, and record one more batch — *guided*: from the start states the
 fitted policy's rollouts leave the data at (``nopg_cli.guide``), *unguided*: from the
-task's usual starts. Both arms of a seed share the first batch; each arm's extra batches
-come from its own continuing random stream.
+task's usual starts, *policy drives*: from the usual starts, the fitted policy acting
+until its action is unsupported, then the source (``--policy-drives``). The arms of a seed
+share the first batch; each arm's extra batches come from the same seeded random stream.
 
 - mountaincar: 1 scripted demonstration (task noise) to start, +1 per round, up to 6;
   the target is ≤ 150 mean steps over the 20 evaluation episodes, every one at the flag;
@@ -47,7 +48,7 @@ EXPERIMENTS = {
     "cartpole": Experiment("cartpole", "random", 500, 500, 4, "samples"),
 }
 QUICK = {"mountaincar": Experiment("mountaincar", "script", 1, 1, 2, "demos")}
-ARMS = ("unguided", "guided")
+ARMS = ("unguided", "guided", "policy drives")
 MC_TARGET_STEPS = 150.0
 
 
@@ -104,7 +105,10 @@ def run_cell(args: tuple[str, Experiment, int, str, int]) -> dict:
         )
         if r + 1 == ex.rounds:
             break
-        guide = make_guide(pf, task, rollouts=data.episodes) if arm == "guided" else None
+        guide = None
+        if arm != "unguided":
+            guide = make_guide(pf, task, rollouts=data.episodes)
+            guide.drives = arm == "policy drives"
         eps += batch(task, ex, ex.step, rng, guide)
     return {"name": name, "seed": seed, "arm": arm, "rounds": rounds,
             "seconds": time.perf_counter() - t0}  # fmt: skip
@@ -118,7 +122,7 @@ def plot(rows: list[dict], experiments: dict[str, Experiment], path: Path) -> No
     fig = figure((6.4 * len(experiments), 4.4))
     axes = fig.subplots(1, len(experiments), squeeze=False)[0]
     for ax, (name, ex) in zip(axes, experiments.items(), strict=True):
-        for arm, colour in zip(ARMS, ("tab:grey", "tab:blue"), strict=True):
+        for arm, colour in zip(ARMS, ("tab:grey", "tab:blue", "tab:orange"), strict=True):
             rs = [r for r in rows if r["name"] == name and r["arm"] == arm]
             for i, r in enumerate(rs):
                 x = [q["size"] for q in r["rounds"]]
@@ -160,15 +164,16 @@ def report(rows: list[dict], experiments: dict[str, Experiment], seeds: int, png
             body.append([arm, *cells, firsts])
         out.append(f"## {name}\n\n" + table(header, body))
         inf = ex.first + ex.rounds * ex.step  # "never" counts as one batch beyond the last
-        g = [inf if v is None else v for v in reach["guided"]]
         u = [inf if v is None else v for v in reach["unguided"]]
-        fewer = sum(a < b for a, b in zip(g, u, strict=True))
-        same = sum(a == b for a, b in zip(g, u, strict=True))
-        out.append(
-            f"Guided reached the target with fewer {ex.unit} in {fewer} of {len(g)} seeds, "
-            f"as many in {same}, more in {len(g) - fewer - same} (never = counted as "
-            f"{inf})."
-        )
+        for arm in ARMS[1:]:
+            g = [inf if v is None else v for v in reach[arm]]
+            fewer = sum(a < b for a, b in zip(g, u, strict=True))
+            same = sum(a == b for a, b in zip(g, u, strict=True))
+            out.append(
+                f"{arm}: reached the target with fewer {ex.unit} than unguided in {fewer} of "
+                f"{len(g)} seeds, as many in {same}, more in {len(g) - fewer - same} (never "
+                f"= {inf})."
+            )
     return "\n\n".join(out)
 
 

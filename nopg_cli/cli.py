@@ -185,8 +185,9 @@ class TaskListHelp(click.Command):
 @click.option(
     "--policy-drives",
     is_flag=True,
-    help="Keyboard with --guide: the guide policy drives each episode until an arrow key "
-    "takes over; the file counts the policy's steps per episode (metadata policy_steps).",
+    help="With --guide: the guide policy drives each episode until an arrow key takes over "
+    "(keyboard) or until its action is unsupported (script, random: from the usual "
+    "starts); the file counts the policy's steps per episode (metadata policy_steps).",
 )
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
 @user_errors
@@ -232,8 +233,8 @@ def record(
             raise NopgError(str(e)) from None
     if source == "keyboard":
         _require_display()  # before the guide's rollouts: they take a few seconds
-    if policy_drives and (guide_path is None or source != "keyboard"):
-        raise NopgError("--policy-drives needs --guide POLICY and the keyboard source")
+    if policy_drives and guide_path is None:
+        raise NopgError("--policy-drives needs --guide POLICY")
     if guide_path is not None and source == "grid":
         raise NopgError("--guide is for the keyboard, script and random sources, not grid")
     if guide_path is not None and guide_path.resolve() == out.resolve():
@@ -251,6 +252,8 @@ def record(
         **({"guided_by": guide_path.name} if guide_path is not None else {}),
     )
     guide = None if guide_path is None else _load_guide(guide_path, t, seed)
+    if guide is not None and source != "keyboard":
+        guide.drives = policy_drives  # the keyboard's person decides when to take over
     try:
         _run_source(
             session, source, episodes, samples, shape, noise, rng, fps, guide, policy_drives

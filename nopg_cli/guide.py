@@ -124,6 +124,9 @@ class Guide:
     failed: list[bool]
     gaps: list[Gap]
     proposed: dict[int, int] = field(default_factory=dict)  # rollout → starts proposed there
+    # DAgger-style: instead of starting at a gap, the policy drives each episode from the
+    # usual start until its own action is unsupported, and the source takes over there.
+    drives: bool = False
 
     def add(self, states: np.ndarray, actions: np.ndarray) -> None:
         """Count newly recorded (states, actions) as data and re-judge the gaps."""
@@ -137,6 +140,14 @@ class Guide:
         # Rollouts whose gap was proposed least often first: a gap the new data did not
         # fill (random actions rarely match the policy's) must not take every episode.
         return min(self.gaps, key=lambda g: self.proposed.get(g.episode, 0))
+
+    def drive(self, obs: np.ndarray) -> np.ndarray | None:
+        """The policy's action at ``obs`` (dS,) while the data support it, else None."""
+        if self.model.unsupported(np.asarray(obs)[None, :])[0] >= GAP_U:
+            return None
+        from nopg_cli.evaluate import policy_actions
+
+        return policy_actions(self.model.pf.net)(np.asarray(obs, dtype=np.float64))
 
     def next_gap(self) -> Gap | None:
         """The most needed start state now, or None where the policy never leaves its data."""

@@ -244,3 +244,27 @@ def save_demos_for(tmp_path, name):
     task = get_task(name)
     demos = headless.in_memory(task, "random", 0, 0.0, samples=60)
     return save_demos(tmp_path / f"{name}.npz", demos)
+
+
+@pytest.mark.parametrize("source", ["script", "random"])
+def test_headless_policy_drives_until_its_action_is_unsupported(mc_guide_policy, source):
+    _, pf, task = mc_guide_policy
+    guide = make_guide(pf, task, episodes=2, seed=0)
+    guide.drives = True
+    guide.add = lambda states, actions: None  # type: ignore[method-assign]  # one measure
+    model, rng = support_model(pf), np.random.default_rng(5)
+    if source == "script":
+        eps = list(headless.script_episodes(task, 4, 0.0, rng, guide))
+    else:
+        eps = list(headless.random_episodes(task, 2000, 0.0, rng, guide))
+    for ep in eps:
+        k = ep.policy_steps
+        obs, acts = np.stack(ep.observations), np.stack(ep.actions)
+        with torch.no_grad():
+            own = np.clip(pf.net(torch.as_tensor(obs[:k])).numpy(), -1, 1)
+        np.testing.assert_allclose(acts[:k], own)
+        u = model.unsupported(obs)
+        assert (u[:k] < GAP_U).all()
+        if k < len(ep):  # the source took over where the policy's action lost its support
+            assert u[k] >= GAP_U
+    assert any(0 < ep.policy_steps < len(ep) for ep in eps)  # it drove, then the source

@@ -25,10 +25,32 @@ def start(
 ) -> np.ndarray:
     """An episode's first observation: the guide's most needed start state, or ``usual``
     (the source's own reset) without a guide or when the policy leaves its data nowhere."""
-    gap = guide.next_gap() if guide is not None else None
+    gap = guide.next_gap() if guide is not None and not guide.drives else None
     if gap is None:
         return usual(env, rng)
     return require(task, StartsAt).start_at(env, rng, gap.state)
+
+
+class Driver:
+    """Who acts in an episode: with a guide that ``drives``, its policy from the start
+    until its action is unsupported, then the source (counted in ``policy_steps``)."""
+
+    def __init__(self, guide: Guide | None) -> None:
+        self.guide = guide if guide is not None and guide.drives else None
+        self.driving = self.guide is not None
+
+    def act(self, obs: np.ndarray, source_action: np.ndarray) -> np.ndarray:
+        if self.driving:
+            assert self.guide is not None
+            own = self.guide.drive(obs)
+            if own is not None:
+                return own
+            self.driving = False
+        return source_action
+
+    def count(self, ep: EpisodeBuffer) -> None:
+        if self.driving:
+            ep.policy_steps = len(ep)
 
 
 def _learn(guide: Guide | None, ep: EpisodeBuffer) -> None:
@@ -48,12 +70,14 @@ def script_episodes(
         for _ in range(episodes):
             policy = scripted.scripted_policy(rng)
             obs = start(task, env, rng, guide, task.reset)
-            ep = EpisodeBuffer()
+            ep, driver = EpisodeBuffer(), Driver(guide)
             while True:
-                action = noisy(policy(obs), noise, rng, low, high)
+                # The script sees every step, driving or not: its own state stays current.
+                action = noisy(driver.act(obs, policy(obs)), noise, rng, low, high)
                 nxt, reward, term, trunc, _ = env.step(action.astype(env.action_space.dtype))
                 nxt = np.asarray(nxt, dtype=np.float64)
                 ep.add(obs, action, float(reward), nxt, term, trunc)
+                driver.count(ep)
                 obs = nxt
                 if term or trunc:
                     break
@@ -73,19 +97,21 @@ def random_episodes(
     every = task.random_reset_every
     env = task.make_env()
     try:
-        ep = EpisodeBuffer()
+        ep, driver = EpisodeBuffer(), Driver(guide)
         obs = start(task, env, rng, guide, task.random_reset)
         for _ in range(samples):
-            action = noisy(task.random_action(rng, obs), noise, rng, low, high)
+            own = task.random_action(rng, obs)  # drawn every step: the stream stays aligned
+            action = noisy(driver.act(obs, own), noise, rng, low, high)
             nxt, reward, term, trunc, _ = env.step(action.astype(env.action_space.dtype))
             nxt = np.asarray(nxt, dtype=np.float64)
             trunc = bool(trunc) or (every is not None and len(ep) + 1 >= every)
             ep.add(obs, action, float(reward), nxt, term, trunc)
+            driver.count(ep)
             obs = nxt
             if term or trunc:
                 _learn(guide, ep)
                 yield ep
-                ep = EpisodeBuffer()
+                ep, driver = EpisodeBuffer(), Driver(guide)
                 obs = start(task, env, rng, guide, task.random_reset)
         if len(ep):
             yield ep  # the last, cut episode (closed as truncated)
