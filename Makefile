@@ -42,13 +42,14 @@ demo: install
 	$(NOPG) export $(DEMO)/mountaincar.pt --out $(DEMO)/mountaincar.ts.pt --force
 
 # The thesis' experiments (benchmarks/results/*.md + PNGs, stitched into
-# benchmarks/RESULTS.md): three hours or so on 2 cores (trust.py alone about one). bench-quick
-# is the smoke run. The cell benchmarks (experiment x size x seed) run on a local Ray with
-# this machine's cores (BACKEND=pool: a process pool; RAY_ADDRESS=...: an existing cluster);
-# SEEDS=10 gives the thesis' trial count. The timing benchmarks run alone, one at a time.
+# benchmarks/RESULTS.md): three and a half hours or so on 2 cores (trust.py alone about one,
+# guided.py 40 minutes). bench-quick is the smoke run. The cell benchmarks (experiment x size
+# x seed) run on a local Ray with this machine's cores (BACKEND=pool: a process pool;
+# RAY_ADDRESS=...: an existing cluster); SEEDS=10 gives the thesis' trial count. The timing
+# benchmarks run alone, one at a time.
 BACKEND ?= ray
 SEEDS ?=
-CELL_BENCHES := pendulum_grid random_data mountaincar trust
+CELL_BENCHES := pendulum_grid random_data mountaincar trust guided
 SOLO_BENCHES := lqr_gradient speed whole_fit solvers
 bench: install
 	for b in $(CELL_BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b \

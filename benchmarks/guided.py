@@ -185,6 +185,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--experiments", default=None, help=f"comma-separated, from {list(EXPERIMENTS)}")
     add_cell_arguments(p)
     p.add_argument("--out", type=Path, default=None, help="report path")
+    p.add_argument("--plots", type=Path, default=RESULTS, help="folder for the PNG")
     args = p.parse_args(argv)
     seeds = args.seeds or (1 if args.quick else 5)
     iterations = args.iterations or (50 if args.quick else 500)
@@ -201,7 +202,8 @@ def main(argv: list[str] | None = None) -> None:
         steps = ", ".join(f"{q['size']}: {q['steps']:.0f}" for q in r["rounds"])
         print(f"{r['name']} seed {r['seed']} {r['arm']}: {steps} ({r['seconds']:.0f} s)",
               file=sys.stderr, flush=True)  # fmt: skip
-    png = out.with_suffix(".png")
+    args.plots.mkdir(parents=True, exist_ok=True)
+    png = args.plots / "guided.png"
     plot(rows, experiments, png)
     write_report(out, "Guided recording", report(rows, experiments, seeds, png.name), threads=1)
     print(f"wrote {out} and {png}")

@@ -40,6 +40,7 @@ SECTIONS = (
     ("trust_restarts", "12. Trust, a candidate not adopted: three restarts (mountaincar cells)"),
     ("solvers", "13. Bellman solvers: LU against Krylov on real fits"),
     ("peers", "14. Peers: d3rlpy's BC, TD3+BC, IQL and CQL on the trust cases"),
+    ("guided", "15. Guided recording: data where the policy leaves its data"),
 )
 
 

@@ -28,6 +28,7 @@ QUICK = [
     ("benchmarks.trust", ["--jobs", "1"]),
     ("benchmarks.whole_fit", []),
     ("benchmarks.solvers", []),
+    ("benchmarks.guided", ["--jobs", "1"]),
 ]
 NO_PLOTS = ("benchmarks.speed", "benchmarks.trust", "benchmarks.whole_fit", "benchmarks.solvers")
 
