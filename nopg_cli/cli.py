@@ -237,8 +237,8 @@ def record(
         raise NopgError("--policy-drives needs --guide POLICY")
     if guide_path is not None and source == "grid":
         raise NopgError("--guide is for the keyboard, script and random sources, not grid")
-    if guide_path is not None and guide_path.resolve() == out.resolve():
-        raise NopgError("--out would overwrite the guide policy", out)
+    if guide_path is not None:
+        refuse_own_input(out, [guide_path])
     rng = np.random.default_rng(seed)
     session = Session(
         t,
@@ -309,10 +309,11 @@ def _run_source(
 
 def _load_guide(path: Path, task: Any, seed: int) -> Any:
     """The guide for ``--guide``: the policy's rollouts and where they leave its data."""
-    from nopg_cli.guide import make_guide
+    from nopg_cli.guide import GAP_U, make_guide
     from nopg_cli.policy import load_policy
 
     pf = load_policy(path)
+    click.echo(f"guide: rolling out {path.name} to find where it leaves its data", err=True)
     try:
         guide = make_guide(pf, task, seed=seed)
     except NopgError as e:
@@ -320,10 +321,12 @@ def _load_guide(path: Path, task: Any, seed: int) -> Any:
     n, bad = len(guide.paths), sum(guide.failed)
     if guide.gaps:
         g = guide.gaps[0]
+        off = sum(gap.u >= GAP_U for gap in guide.gaps)
         where = ", ".join(f"{k}={v:.3g}" for k, v in zip(task.state_labels, g.state, strict=False))
         click.echo(
-            f"guide: {len(guide.gaps)} of {n} rollouts of {path.name} leave its data "
-            f"({bad} fail); first start at {where} (step {g.step})",
+            f"guide: of {n} rollouts of {path.name}, {bad} fail, {off} leave its data and "
+            f"{len(guide.gaps) - off} fail within it; first start at {where} (step {g.step} "
+            f"of a rollout)",
             err=True,
         )
     else:

@@ -103,7 +103,7 @@ def test_cli_guided_recording(mc_guide_policy, tmp_path, cli):
     r = cli("record", "mountaincar", "--source", "script", "--episodes", "1", "--seed", "2",
             "--guide", path, "--out", out)  # fmt: skip
     assert r.exit_code == 0, r.output
-    assert "leave its data" in r.output
+    assert "leave its data and" in r.output
     demos = load_demos(out)
     assert demos.metadata["guided_by"] == path.name
 
@@ -119,6 +119,13 @@ def test_cli_guide_errors(mc_guide_policy, tmp_path, cli):
         assert r.exit_code == 2, r.output
         assert words in r.output and "Traceback" not in r.output
         assert not (tmp_path / "x.npz").exists()
+    before = path.read_bytes()
+    r = cli("record", "mountaincar", "--source", "script", "--guide", path, "--out", path,
+            "--force")  # fmt: skip
+    assert r.exit_code == 2 and "input" in r.output and path.read_bytes() == before
+    r = cli("record", "mountaincar", "--source", "script", "--policy-drives",
+            "--out", tmp_path / "x.npz")  # fmt: skip
+    assert r.exit_code == 2 and "needs --guide" in r.output
 
 
 def test_panel_marks_the_start_and_the_unsupported_region(mc_guide_policy):
