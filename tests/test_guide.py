@@ -8,6 +8,8 @@ import numpy as np
 import pygame
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 
 from nopg_cli.demos import load_demos
 from nopg_cli.fit import FitConfig, run_fit
@@ -275,3 +277,32 @@ def test_headless_policy_drives_until_its_action_is_unsupported(mc_guide_policy,
         if k < len(ep):  # the source took over where the policy's action lost its support
             assert u[k] >= GAP_U
     assert any(0 < ep.policy_steps < len(ep) for ep in eps)  # it drove, then the source
+
+
+@given(
+    steps=st.one_of(
+        st.none(),
+        st.integers(-5, 600),
+        st.text(max_size=3),
+        st.lists(
+            st.one_of(st.integers(-5, 600), st.floats(), st.booleans(), st.none()), max_size=4
+        ),  # fmt: skip
+    )
+)
+def test_any_policy_steps_metadata_loads_or_is_refused_in_one_line(tmp_path, raw_npz, steps):
+    from nopg_cli.errors import NopgError
+
+    demos = headless.in_memory(get_task("mountaincar"), "random", 0, 0.0, samples=40)
+    lengths = demos.episode_lengths().tolist()
+    meta = dict(demos.metadata, policy_steps=steps)
+    path = raw_npz(tmp_path / "f.npz", demos.arrays(), meta)
+    ok = steps is None or (
+        isinstance(steps, list)
+        and len(steps) == len(lengths)
+        and all(type(k) is int and 0 <= k <= n for k, n in zip(steps, lengths, strict=True))
+    )
+    try:
+        load_demos(path)
+        assert ok, steps
+    except NopgError as e:
+        assert not ok and "policy_steps" in str(e) and "\n" not in str(e)

@@ -224,3 +224,23 @@ def test_an_exit_after_a_handled_interrupt_keeps_its_status_and_output(tmp_path)
     bad = code.replace("'--version'", "'--no-such-option'")
     r = subprocess.run([sys.executable, "-c", bad], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no such option" in r.stderr.lower(), r.stderr
+
+
+@pytest.mark.parametrize("sig", SIGNALS, ids=lambda s: signal.Signals(s).name)
+def test_guided_record(tmp_path, nopg_process, policy, sig):
+    """record --guide: the guide's rollouts first, then the same atomic saves."""
+    out = tmp_path / "g.npz"
+    proc = start(nopg_process, "record", "mountaincar", "--source", "script", "--episodes",
+                 "200", "--seed", "3", "--guide", policy, "--out", out)  # fmt: skip
+    wait_for(proc, out.exists, "the first save")
+    stdout, stderr = stop(proc, sig, float(RNG.uniform(0.0, 1.5)))
+    no_partials(tmp_path, sig)
+    said = re.search(r"wrote .*: (\d+) episodes", stdout)
+    if sig == signal.SIGKILL:
+        assert proc.returncode == -signal.SIGKILL and said is None
+    else:
+        assert proc.returncode in (0, -sig), stderr
+    demos = load_demos(out)  # whole, whatever moment the signal came
+    assert demos.metadata["guided_by"] == policy.name
+    if said is not None:
+        assert demos.n_episodes == int(said.group(1)) > 0
