@@ -5,8 +5,8 @@ thin. ``SupportModel`` is the fit's support measure (``nopg.support``) rebuilt f
 file, so any (state, action) can be judged against the demonstrations the policy was fitted
 on — plus any recorded since (``with_data``). ``Guide`` rolls the policy out in the
 simulator once and marks, on each rollout, the first state where the policy acts without
-support (``u ≥ GAP_U``; a failed rollout that never leaves the data gives its least
-supported state): the start states the recorder proposes, most needed first. As episodes
+support (``u ≥ GAP_U``; a failed rollout that never leaves the data gives the state it
+ends in): the start states the recorder proposes, most needed first. As episodes
 are added the gaps are re-judged on the same rollouts, so the next episode goes where help
 is still missing rather than to the gap just filled.
 """
@@ -145,9 +145,9 @@ class Guide:
         """The policy's action at ``obs`` (dS,) while the data support it, else None."""
         if self.model.unsupported(np.asarray(obs)[None, :])[0] >= GAP_U:
             return None
-        from nopg_cli.evaluate import policy_actions
-
-        return policy_actions(self.model.pf.net)(np.asarray(obs, dtype=np.float64))
+        with torch.no_grad():
+            o = torch.as_tensor(obs, dtype=torch.float64).unsqueeze(0)
+            return self.model.pf.net.mean_std(o)[0][0].numpy()
 
     def next_gap(self) -> Gap | None:
         """The most needed start state now, or None where the policy never leaves its data."""
