@@ -209,7 +209,8 @@ def record(
 
     TASK is one of {tasks}.
     Keyboard: the arrow keys drive; after an episode -> / n next, <- / r re-record,
-    Esc / q stop. Ctrl+C or a crash never loses a finished episode.
+    Esc / q stop. Ctrl+C or a crash never loses a finished episode. With --guide, each
+    episode first offers the start where the policy needs data: Enter / g there, u usual.
     \f
     (Long because click passes each option as a parameter; the work is ``_run_source``.)
     """
