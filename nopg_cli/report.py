@@ -26,6 +26,16 @@ def _stats(x: np.ndarray, fmt: str = ".1f") -> str:
     return f"{x.mean():{fmt}} ± {x.std():{fmt}} [{x.min():{fmt}}, {x.max():{fmt}}]"
 
 
+def _source(meta: dict) -> str:
+    """The source column: the source, its guide and how many steps the guide drove."""
+    out = str(meta["source"])
+    if meta.get("guided_by"):
+        out += f", guided by {meta['guided_by']}"
+    if meta.get("policy_steps"):
+        out += f" (drove {sum(meta['policy_steps'])} steps)"
+    return out
+
+
 def demos_summary(parts: Sequence[Demos], merged: Demos | None = None) -> str:
     """One row per file (and a total row for merged files), then the state ranges."""
     rows = []
@@ -36,7 +46,7 @@ def demos_summary(parts: Sequence[Demos], merged: Demos | None = None) -> str:
             [
                 label,
                 d.task,
-                m["source"] if d is not merged else "-",
+                _source(m) if d is not merged else "-",
                 f"{m['action_noise_std']:g}" if d is not merged else "-",
                 d.n_episodes,
                 d.n,

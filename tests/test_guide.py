@@ -108,6 +108,8 @@ def test_cli_guided_recording(mc_guide_policy, tmp_path, cli):
     assert "leave its data and" in r.output
     demos = load_demos(out)
     assert demos.metadata["guided_by"] == path.name
+    r = cli("info", out)
+    assert r.exit_code == 0 and f"script, guided by {path.name}" in r.output
 
 
 def test_cli_guide_errors(mc_guide_policy, tmp_path, cli):
