@@ -58,6 +58,7 @@ SETTINGS: dict[str, dict] = {
     "pessimism 1, rival Eq. 34 fit": {"rival": True},
     "pessimism 1, NOPG-S": {"variant": "s"},
     "pessimism 1, 3 restarts": {"restarts": 3},
+    # Measured and not adopted (notes/trust.md): no better than either end.
     "pessimism 0.5": {"pessimism": 0.5},
 }
 DEFAULT_SETTINGS = ("default (pessimism 1)", "Eq. 34 (pessimism 0)")
