@@ -40,6 +40,10 @@ demo: install
 	$(NOPG) fit $(DEMO)/mountaincar.npz --out $(DEMO)/mountaincar.pt --force --seed 0
 	$(NOPG) eval $(DEMO)/mountaincar.pt --rrd out.rrd --png $(DEMO)/png --force
 	$(NOPG) export $(DEMO)/mountaincar.pt --out $(DEMO)/mountaincar.ts.pt --force
+	SDL_VIDEODRIVER=dummy $(NOPG) record mountaincar --source script --episodes 1 --seed 1 \
+		--guide $(DEMO)/mountaincar.pt --out $(DEMO)/mountaincar-guided.npz --force
+	$(NOPG) fit $(DEMO)/mountaincar.npz $(DEMO)/mountaincar-guided.npz --seed 0 \
+		--refit $(DEMO)/mountaincar.pt --out $(DEMO)/mountaincar-refit.pt --force
 
 # The thesis' experiments (benchmarks/results/*.md + PNGs, stitched into
 # benchmarks/RESULTS.md): three and a half hours or so on 2 cores (trust.py alone about one,
