@@ -59,7 +59,8 @@ class SupportModel:
         states = np.asarray(states, dtype=np.float64)
         if not len(states):
             return np.zeros(0)
-        nb = state_neighbours(self.states, states, self.h_s, self.k)
+        # One query thread: scipy's extra ones outlive a Ctrl+C and crash the exit.
+        nb = state_neighbours(self.states, states, self.h_s, self.k, workers=1)
         act = _policy_draws(self.pf.net, states, seed, self.draws)
         log_d = log_density(nb.log_psi, self.actions[nb.idx], act, self.sup.h)
         if start:

@@ -227,15 +227,10 @@ def test_an_exit_after_a_handled_interrupt_keeps_its_status_and_output(tmp_path)
 
 
 @pytest.mark.parametrize("sig", SIGNALS, ids=lambda s: signal.Signals(s).name)
-def test_guided_record(tmp_path, nopg_process, policy, sig, request):
-    """record --guide: the guide's rollouts first, then the same atomic saves."""
-    if sig != signal.SIGKILL:
-        # A KNOWN DEFECT, found by this test (session 9, issue 16's note): about 1 run in 8,
-        # the process segfaults (-11) in a non-main Python thread after "interrupted",
-        # while the main thread flushes the session; the file is complete either way. Not
-        # yet explained; marked so that it is reported on every run instead of hidden.
-        why = "segfault after Ctrl+C/SIGTERM in guided recording, ~1 in 8"
-        request.applymarker(pytest.mark.xfail(reason=why, strict=False))
+def test_guided_record(tmp_path, nopg_process, policy, sig):
+    """record --guide: the guide's rollouts first, then the same atomic saves. (It found
+    scipy's KD-tree query threads crashing the exit after Ctrl+C: the guide queries with
+    one thread.)"""
     out = tmp_path / "g.npz"
     proc = start(nopg_process, "record", "mountaincar", "--source", "script", "--episodes",
                  "200", "--seed", "3", "--guide", policy, "--out", out)  # fmt: skip

@@ -38,16 +38,24 @@ class Neighbours:
 
 
 def state_neighbours(
-    data_states: np.ndarray, queries: np.ndarray, h_s: np.ndarray, k: int, dtype=torch.float64
+    data_states: np.ndarray,
+    queries: np.ndarray,
+    h_s: np.ndarray,
+    k: int,
+    dtype=torch.float64,
+    workers: int = -1,
 ) -> Neighbours:
     """The ``k`` largest-ψ samples of each query.
 
-    data_states: (n, dS) the s_j; queries: (m, dS); h_s: (dS,) state bandwidths.
+    data_states: (n, dS) the s_j; queries: (m, dS); h_s: (dS,) state bandwidths. workers:
+    the KD-tree's query threads (-1: every core). scipy runs them as Python threads that a
+    Ctrl+C in the main thread abandons mid-query: callers that are interrupted while they
+    go on (the recorder's guide) pass 1.
     """
     n = data_states.shape[0]
     k = int(min(max(k, 1), n))
     tree = cKDTree(data_states / h_s)
-    _, idx = tree.query(queries / h_s, k=k, workers=-1)
+    _, idx = tree.query(queries / h_s, k=k, workers=workers)
     idx = np.asarray(idx, dtype=np.int64).reshape(len(queries), k)
     diff = torch.as_tensor(queries[:, None, :] - data_states[idx], dtype=dtype)
     log_psi = log_gauss(diff, torch.as_tensor(h_s, dtype=dtype))
