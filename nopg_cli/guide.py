@@ -28,6 +28,7 @@ from nopg_cli.tasks import Task
 from nopg_cli.tasks.base import StartsAt, require
 
 if TYPE_CHECKING:
+    from nopg_cli.demos import EpisodeBuffer
     from nopg_cli.evaluate import Episode
 
 DEFAULTS = FitConfig()
@@ -133,6 +134,11 @@ class Guide:
         """Count newly recorded (states, actions) as data and re-judge the gaps."""
         self.model = self.model.with_data(states, actions)
         self.gaps = find_gaps(self.model, self.paths, self.failed)
+
+    def add_episode(self, ep: EpisodeBuffer) -> None:
+        """``add`` a recorded episode's (states, actions)."""
+        if len(ep):
+            self.add(np.stack(ep.observations), np.stack(ep.actions))
 
     def peek(self) -> Gap | None:
         """The start ``next_gap`` would give, without using it up."""

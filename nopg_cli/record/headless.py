@@ -54,8 +54,8 @@ class Driver:
 
 
 def _learn(guide: Guide | None, ep: EpisodeBuffer) -> None:
-    if guide is not None and len(ep):
-        guide.add(np.stack(ep.observations), np.stack(ep.actions))
+    if guide is not None:
+        guide.add_episode(ep)
 
 
 def script_episodes(

@@ -171,7 +171,7 @@ class KeyboardRecorder:
     def _learn(self, ep: EpisodeBuffer) -> None:
         """A kept episode is data now: re-judge the guide's gaps, redraw the panel."""
         if self.guide is not None and len(ep):
-            self.guide.add(np.stack(ep.observations), np.stack(ep.actions))
+            self.guide.add_episode(ep)
             self.panel = None
 
     def _begin(self, clock) -> np.ndarray:
