@@ -76,6 +76,8 @@ class EvalSummary:
     j_hat: float
     gamma: float
     thin_mass: float | None = None
+    # From the policy file: the start's distance to the data in state bandwidths (fit's).
+    start_distance: float | None = None
     episodes: int | None = None
     return_mean: float | None = None
     return_ci95: float | None = None
@@ -96,7 +98,10 @@ class EvalSummary:
     def items(self) -> list[tuple[str, float | int | None]]:
         """(name, value) of every number, rollout ones only when there were rollouts."""
         pairs = [(f.name, getattr(self, f.name)) for f in fields(self)]
-        return [(k, v) for k, v in pairs if self.rolled_out or k in ("j_hat", "gamma", "thin_mass")]
+        return [(k, v) for k, v in pairs if self.rolled_out or k in MODEL_NUMBERS]
+
+
+MODEL_NUMBERS = ("j_hat", "gamma", "thin_mass", "start_distance")
 
 
 @dataclass
@@ -269,6 +274,8 @@ def model_preview(pf: PolicyFile) -> EvalSummary:
     older files: the joint-density ``thin_mass`` with the fit's widened bandwidths)."""
     m = pf.model
     out = EvalSummary(j_hat=_j_hat(pf.metadata), gamma=_gamma(pf.metadata))
+    if pf.metadata.support is not None:
+        out.start_distance = pf.metadata.support.start_distance
     off = support_off_data(pf)
     if off is not None:
         out.thin_mass = off

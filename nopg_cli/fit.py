@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from nopg_cli import __version__
@@ -36,7 +37,7 @@ from nopg_cli.nopg.support import (
 from nopg_cli.nopg.variants import variant
 from nopg_cli.optim import Adam
 from nopg_cli.policy import PolicyFile, PolicyNet, clone_actions, make_policy
-from nopg_cli.policy_metadata import PolicyMetadata, SupportRecord
+from nopg_cli.policy_metadata import START_DISTANCE_WARNING, PolicyMetadata, SupportRecord
 from nopg_cli.tasks import Task
 
 DTYPE = torch.float64
@@ -833,7 +834,10 @@ def trust_checks(
     (``bandwidth_sensitivity``, pessimistic fits only). ev: the policy's final evaluation;
     extra_solves: False skips the two checks that solve other models (after Ctrl+C)."""
     meta = support_metadata(prep.support, ev.off_data)
+    meta.start_distance = start_distance(prep)
     warnings = []
+    if meta.start_distance > START_DISTANCE_WARNING:
+        warnings.append(start_warning(meta.start_distance, task))
     if ev.off_data is not None and ev.off_data > OFF_DATA_WARNING:
         warnings.append(off_data_warning(ev.off_data))
     worst, span = prep.support.halt_value, prep.support.span
@@ -858,6 +862,34 @@ def trust_checks(
                 "where the policy goes; nopg eval --png)"
             )
     return meta, warnings
+
+
+def start_distance(prep: Prepared) -> float:
+    """The median, over μ₀'s draws, of the distance from the start to the nearest state the
+    model holds, in state bandwidths (‖(s₀ − sⱼ)/h_s‖).
+
+    The support measure judges the start's decisions by the actions taken near it however
+    far "near" is (``support.conditional``: data that start elsewhere must not make every
+    start leak), so a start the data never reach is invisible to it: 10³ random pendulum
+    samples from upright hold no state within 10 bandwidths of the bottom at rest, where
+    evaluation starts, and every seed's Ĵ (−110 … −180) describes some other state's future
+    (rollouts earn −250 discounted, −3 800 in all). Mountaincar demonstrations and
+    cart-pole data lie within 1.6 bandwidths of theirs (benchmarks/notes/trust.md).
+    """
+    scale = np.asarray(prep.h_s, dtype=np.float64)
+    data = np.asarray(prep.data.observations, dtype=np.float64) / scale
+    starts = prep.mu0_states.numpy().astype(np.float64) / scale
+    dist, _ = cKDTree(data).query(starts, k=1, workers=1)
+    return float(np.median(dist))
+
+
+def start_warning(distance: float, task: Task) -> str:
+    return (
+        f"the task's start states lie {distance:.1f} state bandwidths (median) from the "
+        "nearest recorded state, so J_hat from there is a guess about states the data never "
+        f"reach; record episodes from the start (nopg record {task.name} --guide POLICY "
+        "starts where the policy needs data)"
+    )
 
 
 def constant_j_hats(prep: Prepared, cfg: FitConfig, k: int) -> list[float]:

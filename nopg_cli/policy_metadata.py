@@ -13,6 +13,11 @@ from collections.abc import Callable
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from typing import Any
 
+# Beyond 3 state bandwidths a start's nearest data state has a kernel weight below e^-4.5
+# (1 %) of its own: the model's rows from there are normalised over data that barely reach
+# it. fit warns above it, and eval's table beside the number.
+START_DISTANCE_WARNING = 3.0
+
 
 @dataclass
 class SupportRecord:
@@ -29,6 +34,8 @@ class SupportRecord:
     off_data: float | None = None
     # Pessimistic fits: Ĵ of the final policy with the state bandwidths × each factor.
     j_hat_state_bandwidth: dict[str, float] | None = None
+    # Median distance from μ₀'s draws to the nearest model state, in state bandwidths.
+    start_distance: float | None = None
 
 
 @dataclass
@@ -160,6 +167,7 @@ SUPPORT_CHECKS: dict[str, Callable[[Any], bool]] = {
     "top_value": _maybe(_number),
     "off_data": _maybe(_number),
     "j_hat_state_bandwidth": _maybe(_floats_by_name),
+    "start_distance": _maybe(_number),
 }
 
 

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from nopg_cli.demos import Demos
+from nopg_cli.policy_metadata import START_DISTANCE_WARNING
 
 if TYPE_CHECKING:
     from nopg_cli.evaluate import EvalSummary
@@ -120,7 +121,15 @@ def eval_summary(name: str, summary: EvalSummary) -> str:
         rows.append(["predicted visits acting off the data", f"{100 * s.thin_mass:.1f}%"])
     if s.rollout_thin is not None:
         rows.append(["rollout states where data are thin", f"{100 * s.rollout_thin:.1f}%"])
+    if s.start_distance is not None:
+        rows.append(["start states to the data (state bandwidths)", num(s.start_distance)])
     out = f"{name}\n" + table(["", "value"], rows)
+    if s.start_distance is not None and s.start_distance > START_DISTANCE_WARNING:
+        out += (
+            f"\nwarning: the task's start states lie {s.start_distance:.1f} state bandwidths "
+            "from the nearest recorded state: J_hat from there is a guess about states the "
+            "data never reach; record episodes from the start"
+        )
     if s.thin_mass is not None and s.thin_mass > THIN_WARNING:
         out += (
             f"\nwarning: the model predicts {100 * s.thin_mass:.0f}% of the policy's visits "

@@ -196,3 +196,34 @@ def test_tasks_judged_by_their_return_have_a_success_test():
     assert pendulum.episode_success(False, True, 500, -3700.0) is False
     assert mc.episode_success(True, False, 120, -3700.0) is True
     assert lqr.episode_success(False, True, 30, -1.0) is None
+
+
+def test_start_far_from_the_data_is_flagged_by_fit_and_eval(mc_policy, tmp_path, cli):
+    """Random pendulum data recorded from upright never come near the bottom at rest, where
+    evaluation starts: fit measures the start's distance to the data in state bandwidths,
+    stores it and warns; eval's preview shows it and warns too. Mountain-car demonstrations
+    start where the task does: no such warning."""
+    from nopg_cli.demos import save_demos
+    from nopg_cli.policy_metadata import START_DISTANCE_WARNING
+
+    task = get_task("pendulum")
+    demos = in_memory(task, "random", 0, 0.0, samples=300)
+    data = save_demos(tmp_path / "random.npz", demos)
+    out = tmp_path / "p.pt"
+    r = cli("fit", data, "--out", out, "--iterations", "3", "--quiet")
+    assert r.exit_code == 0, r.output
+    pf = load_policy(out)
+    # Independently: the nearest recorded state to the bottom at rest, in bandwidths.
+    z = (demos.observations - [-1.0, 0.0, 0.0]) / np.asarray(pf.metadata.h_s)
+    nearest = float(np.sqrt((z**2).sum(1)).min())
+    assert pf.metadata.support.start_distance == pytest.approx(nearest, rel=1e-4)
+    assert nearest > START_DISTANCE_WARNING
+    assert any("start states lie" in w for w in pf.metadata.warnings)
+    assert "start states lie" in r.stderr and str(data) in r.stderr
+    r = cli("eval", out, "--no-rollout")
+    assert r.exit_code == 0 and "start states to the data" in r.output
+    assert "start states lie" in r.output
+
+    _, mc, _ = mc_policy
+    assert mc.metadata.support.start_distance < START_DISTANCE_WARNING
+    assert not any("start states lie" in w for w in mc.metadata.warnings)
