@@ -74,7 +74,11 @@ def measure(
     task = get_task("pendulum")
     demos = record(task, "random", seed, samples=n)
     base_rss = peak_rss_mb()
-    cfg = FitConfig(seed=seed, variant=variant, pessimism=pessimism, solver=solver)
+    # One-step transitions without mirror images: the model holds n transitions, so the
+    # table is update time against model size (``whole_fit`` times the default fit).
+    cfg = FitConfig(
+        seed=seed, variant=variant, pessimism=pessimism, solver=solver, mirror=False, model_step=1
+    )
     t0 = time.perf_counter()
     prep = prepare(demos, task, cfg, np.random.default_rng(seed))
     prepare_s = time.perf_counter() - t0

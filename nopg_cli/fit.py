@@ -19,7 +19,7 @@ from nopg_cli import __version__
 from nopg_cli.demos import MAX_MAGNITUDE, MAX_REACH, Demos
 from nopg_cli.errors import NopgError
 from nopg_cli.mirror import mirrored
-from nopg_cli.model_step import coarsen
+from nopg_cli.model_step import coarsen, task_step
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_actions
 from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.objective import Evaluation, Model, build_model, evaluate, row_bound
@@ -342,14 +342,15 @@ def prepare(
     (neighbours need h_s, the widening needs the neighbours, the support kernel the
     widening); the checks and the first bandwidths are their own functions."""
     _check_fits_task(demos, task)
-    step = cfg.model_step or task.model_step
+    step = cfg.model_step or task_step(demos, task.model_step)
     step_gamma = task.gamma if cfg.gamma is None else cfg.gamma
     values = demos
     if cfg.mirror and task.mirror_signs is None:
         raise NopgError(f"task {task.name} declares no mirror symmetry; fit without --mirror")
     signs = None if cfg.mirror is False else task.mirror_signs
     if signs is not None:
-        demos = mirrored(demos, signs)
+        demos = mirrored(demos, signs)  # itself where the data hold their images already
+    with_images = demos is not values
     # The recorded actions, not the k-step means: their range would depend on where the
     # data's episodes ended (a window a fall cuts short keeps one raw action).
     low, high = policy_bounds(task, demos.actions)
@@ -400,7 +401,7 @@ def prepare(
         data=demos,
         model_step=step,
         step_gamma=step_gamma,
-        mirrored=signs is not None,
+        mirrored=with_images,
     )
 
 

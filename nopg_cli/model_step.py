@@ -39,6 +39,34 @@ def chains(demos: Demos) -> np.ndarray:
     return out
 
 
+def chain_runs(demos: Demos) -> np.ndarray:
+    """(n,) i8: how many transitions from t on are chained (t, t + 1, … each continuing)."""
+    link = chains(demos)
+    run = np.ones(demos.n, dtype=np.int64)
+    for t in range(demos.n - 2, -1, -1):
+        if link[t]:
+            run[t] = run[t + 1] + 1
+    return run
+
+
+def window_share(demos: Demos, k: int) -> float:
+    """The share of transitions that start a ``k``-step window ``coarsen`` keeps: a full
+    chain of k, or a shorter one that a terminal state ends."""
+    if demos.n == 0:
+        return 0.0
+    run = chain_runs(demos)
+    last = np.arange(demos.n) + np.minimum(run, k) - 1
+    return float(np.mean((run >= k) | demos.terminated[last]))
+
+
+def task_step(demos: Demos, k: int) -> int:
+    """The task's model step where the data have the episodes for it, else 1: where fewer
+    than half the transitions start a k-step window (a uniform grid records one step per
+    episode) coarsening would drop most of the data. An explicit ``--model-step`` is not
+    second-guessed; ``coarsen`` refuses data that cannot take it."""
+    return k if k == 1 or window_share(demos, k) >= 0.5 else 1
+
+
 def coarsen(demos: Demos, k: int, gamma: float) -> Demos:
     """Transitions of ``k`` environment steps, one starting at each t that has them.
 
@@ -54,12 +82,7 @@ def coarsen(demos: Demos, k: int, gamma: float) -> Demos:
     if k == 1:
         return demos
     n = demos.n
-    link = chains(demos)
-    # run[t]: how many transitions from t on are chained (t, t+1, … each continuing).
-    run = np.ones(n, dtype=np.int64)
-    for t in range(n - 2, -1, -1):
-        if link[t]:
-            run[t] = run[t + 1] + 1
+    run = chain_runs(demos)
     span = np.minimum(run, k)
     last = np.arange(n) + span - 1
     full = span == k

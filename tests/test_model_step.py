@@ -9,6 +9,7 @@ from conftest import synthetic_demos
 from hypothesis import given
 from hypothesis import strategies as st
 
+from nopg_cli.demos import Demos
 from nopg_cli.errors import NopgError
 from nopg_cli.model_step import chains, coarsen
 
@@ -181,6 +182,68 @@ def test_mirrored_data_are_the_images_as_new_episodes() -> None:
     assert coarsen(m, 3, 0.9).n == 2 * coarsen(d, 3, 0.9).n
 
 
+def test_pendulum_mirror_maps_the_dynamics_onto_themselves() -> None:
+    """The symmetry pendulum declares, against the env itself (θ̇ clipping and angle
+    wrapping included): the mirrored state and torque give the mirrored next observation
+    and the same reward."""
+    from nopg_cli.tasks import get_task
+
+    task = get_task("pendulum")
+    signs = np.asarray(task.mirror_signs)
+    rng = np.random.default_rng(0)
+    env = task.make_env()
+    try:
+        for _ in range(50):
+            state = rng.uniform([-np.pi, -8.0], [np.pi, 8.0])
+            torque = rng.uniform(-2, 2, size=1).astype(np.float32)
+            out = []
+            for st_, u in ((state, torque), (-state, -torque)):
+                env.reset(seed=0)
+                obs0 = task.set_state(env, st_)
+                obs, r, *_ = env.step(u)
+                out.append((obs0, np.asarray(obs, dtype=np.float64), r))
+            np.testing.assert_allclose(out[1][0], out[0][0] * signs, atol=1e-6)
+            np.testing.assert_allclose(out[1][1], out[0][1] * signs, atol=1e-5)
+            assert out[1][2] == pytest.approx(out[0][2], rel=1e-6)
+    finally:
+        env.close()
+
+
+def test_mirror_leaves_out_images_the_data_already_hold() -> None:
+    """The mirror of a symmetric pendulum grid is the grid: no image is added, so Table 1's
+    data (and numbers) are what they were. Random data gain every image; an episode is
+    left out only when all its images are duplicates."""
+    from benchmarks.common import record
+    from nopg_cli.mirror import mirrored
+    from nopg_cli.tasks import get_task
+
+    task = get_task("pendulum")
+    grid = record(task, "grid", 0, shape=(10, 10, 2))
+    assert mirrored(grid, task.mirror_signs) is grid
+    d = synthetic_demos((4, 3, 5))
+    signs = (-1.0, -1.0)
+    # Episode 1 made its own mirror image's twin: append the image of episode 0 as data.
+    first = slice(0, 4)
+    twin = Demos(
+        observations=np.concatenate([d.observations, d.observations[first] * signs]),
+        actions=np.concatenate([d.actions, -d.actions[first]]),
+        rewards=np.concatenate([d.rewards, d.rewards[first]]),
+        next_observations=np.concatenate([d.next_observations, d.next_observations[first] * signs]),
+        terminated=np.concatenate([d.terminated, d.terminated[first]]),
+        truncated=np.concatenate([d.truncated, d.truncated[first]]),
+        episode=np.concatenate([d.episode, np.full(4, 3)]),
+        metadata=d.metadata,
+        files=d.files,
+    )
+    m = mirrored(twin, signs)
+    # Episodes 0 and 3 are each other's images: both images are already there.
+    assert m.n == twin.n + 3 + 5
+    np.testing.assert_array_equal(m.episode[twin.n :], [4] * 3 + [5] * 5)
+    np.testing.assert_array_equal(m.observations[twin.n : twin.n + 3], d.observations[4:7] * signs)
+    full = mirrored(d, signs)
+    assert full.n == 2 * d.n
+
+
 def test_fit_mirrors_where_the_task_declares_a_symmetry(cartpole_random) -> None:
     from nopg_cli.fit import FitConfig, prepare
     from nopg_cli.tasks import get_task
@@ -214,3 +277,26 @@ def test_cli_refuses_impossible_model_options(cli, tmp_path) -> None:
         r = cli("fit", demo, "--out", out, "--quiet", *extra)
         assert r.exit_code == 2 and says in r.stderr and len(r.stderr.strip().splitlines()) == 1
         assert not out.exists()
+
+
+def test_task_step_falls_back_to_one_where_episodes_are_single_steps() -> None:
+    """Pendulum's model step is 2, but a uniform grid records one step per episode: the
+    fit keeps 1 there (and the grid's own images: none added), so Table 1's model is the
+    one-step Eq. 34 model it was. Random data chain: the task's 2."""
+    from nopg_cli.fit import FitConfig, prepare
+    from nopg_cli.model_step import task_step, window_share
+    from nopg_cli.record.headless import in_memory
+    from nopg_cli.tasks import get_task
+
+    task = get_task("pendulum")
+    grid = in_memory(task, "grid", 0, 0.0, shape=(10, 10, 2))
+    rand = in_memory(task, "random", 0, 0.0, samples=300)
+    assert window_share(grid, 2) == 0.0 and task_step(grid, 2) == 1
+    assert window_share(rand, 2) == pytest.approx(299 / 300) and task_step(rand, 2) == 2
+    g = prepare(grid, task, FitConfig(), np.random.default_rng(0))
+    assert g.model_step == 1 and not g.mirrored and g.data.n == grid.n
+    r = prepare(rand, task, FitConfig(), np.random.default_rng(0))
+    assert r.model_step == 2 and r.mirrored and r.data.n == 2 * (rand.n - 1)
+    # An explicit --model-step is the user's: coarsen refuses what the grid cannot give.
+    with pytest.raises(NopgError, match="model-step 2"):
+        prepare(grid, task, FitConfig(model_step=2), np.random.default_rng(0))

@@ -49,6 +49,15 @@ class PendulumTask(Task):
     # Random behaviour data (thesis §5.3): start upright at rest, torques from an even mixture
     # of N(−2, 0.75²) and N(+2, 0.75²), clipped; restart every 500 steps.
     random_reset_every: int | None = 500
+    # Pendulum-v1 seen in a mirror: θ̈ = 15 sin θ + 3u is odd in (θ, u) and the reward even,
+    # so (cos θ, sin θ, θ̇) → (cos θ, −sin θ, −θ̇) with the torque negated maps trajectories
+    # onto trajectories (``nopg_cli.mirror``). And one 50-ms step moves θ by a fraction of
+    # its bandwidth below |θ̇| ≈ 1, so the model steps twice as far (``nopg_cli.model_step``;
+    # grid data, one step per episode, keep 1). Together, on random data (10 seeds,
+    # benchmarks/notes/trust.md): 10³ samples swing up in 7 of 10 fits against 0 of 10,
+    # 10⁴ in 4 against 5 — at twice the fit time. Neither alone did (1 of 5 each at 10³).
+    mirror_signs: tuple[float, ...] | None = (1.0, -1.0, -1.0)
+    model_step: int = 2
 
     # The evaluation protocol starts at the bottom at rest (θ = π, θ̇ = 0), deterministic,
     # so one episode says all; μ₀ for fit is that single state too.
