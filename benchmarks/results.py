@@ -41,6 +41,8 @@ SECTIONS = (
     ("solvers", "13. Bellman solvers: LU against Krylov on real fits"),
     ("peers", "14. Peers: d3rlpy's BC, TD3+BC, IQL and CQL on the trust cases"),
     ("guided", "15. Guided recording: data where the policy leaves its data"),
+    ("trust_pendulum_mirror", "16. Trust, adopted: pendulum mirror images and 2-step model"),
+    ("trust_pendulum_variants", "17. Trust, pendulum variants tried (5 seeds)"),
 )
 
 

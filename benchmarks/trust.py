@@ -60,6 +60,14 @@ SETTINGS: dict[str, dict] = {
     "pessimism 1, 3 restarts": {"restarts": 3},
     # Measured and not adopted (notes/trust.md): no better than either end.
     "pessimism 0.5": {"pessimism": 0.5},
+    # Pendulum's mirror images and model step (run with --cases 6,7; results/
+    # trust_pendulum_*.md). The default is "mirror, step 2"; the model step applies to
+    # every task, so these are no settings for the cart-pole cells (its step is 20).
+    "no mirror, step 1": {"mirror": False, "model_step": 1},
+    "mirror, step 1": {"model_step": 1},
+    "no mirror, step 2": {"mirror": False, "model_step": 2},
+    "mirror, step 3": {"model_step": 3},
+    "mirror, step 4": {"model_step": 4},
 }
 DEFAULT_SETTINGS = ("default (pessimism 1)", "Eq. 34 (pessimism 0)")
 

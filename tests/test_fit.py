@@ -137,7 +137,9 @@ def test_policy_stays_within_the_demonstrated_actions(tmp_path):
         **{**demos.arrays(), "actions": np.clip(demos.actions, -1.0, 0.5)},
         metadata=demos.metadata,
     )
-    pf, _ = run_fit(narrow, task, FitConfig(iterations=30, lr=0.1), progress=False)
+    # Without mirror images: the images of [−1, 0.5] would show [−0.5, 1] too.
+    cfg = FitConfig(iterations=30, lr=0.1, mirror=False)
+    pf, _ = run_fit(narrow, task, cfg, progress=False)
     assert pf.metadata.action_low == [-1.0] and pf.metadata.action_high == [0.5]
     obs = torch.as_tensor(np.random.default_rng(0).uniform(-8, 8, size=(2000, 3)))
     with torch.no_grad():
