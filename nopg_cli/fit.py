@@ -38,6 +38,7 @@ from nopg_cli.nopg.variants import variant
 from nopg_cli.optim import Adam
 from nopg_cli.policy import PolicyFile, PolicyNet, clone_actions, make_policy
 from nopg_cli.policy_metadata import START_DISTANCE_WARNING, PolicyMetadata, SupportRecord
+from nopg_cli.report import start_warning
 from nopg_cli.tasks import Task
 
 DTYPE = torch.float64
@@ -838,7 +839,7 @@ def trust_checks(
     meta.start_distance = start_distance(prep)
     warnings = []
     if meta.start_distance > START_DISTANCE_WARNING:
-        warnings.append(start_warning(meta.start_distance, task))
+        warnings.append(start_warning(meta.start_distance, task.name))
     if ev.off_data is not None and ev.off_data > OFF_DATA_WARNING:
         warnings.append(off_data_warning(ev.off_data))
     worst, span = prep.support.halt_value, prep.support.span
@@ -882,15 +883,6 @@ def start_distance(prep: Prepared) -> float:
     starts = prep.mu0_states.numpy().astype(np.float64) / scale
     dist, _ = cKDTree(data).query(starts, k=1, workers=1)
     return float(np.median(dist))
-
-
-def start_warning(distance: float, task: Task) -> str:
-    return (
-        f"the task's start states lie {distance:.1f} state bandwidths (median) from the "
-        "nearest recorded state, so J_hat from there is a guess about states the data never "
-        f"reach; record episodes from the start (nopg record {task.name} --guide POLICY "
-        "starts where the policy needs data)"
-    )
 
 
 def constant_j_hats(prep: Prepared, cfg: FitConfig, k: int) -> list[float]:

@@ -30,12 +30,14 @@ def mirrored(demos: Demos, signs: tuple[float, ...]) -> Demos:
     sum and in cross-validation, changing the model without adding anything. With no image
     left, ``demos`` itself comes back.
     """
+    if demos.n == 0:
+        return demos
     s = np.asarray(signs, dtype=np.float64)
     img_obs, img_next = demos.observations * s, demos.next_observations * s
     keep = _new_image_episodes(demos, img_obs, -demos.actions, img_next)
     if not keep.any():
         return demos
-    offset = int(demos.episode.max()) + 1 if demos.n else 0
+    offset = int(demos.episode.max()) + 1
     # Episodes count up in steps of 1, so the kept images are renumbered.
     _, renumbered = np.unique(demos.episode[keep], return_inverse=True)
 
@@ -59,9 +61,7 @@ def _new_image_episodes(
     demos: Demos, img_obs: np.ndarray, img_actions: np.ndarray, img_next: np.ndarray
 ) -> np.ndarray:
     """(n,) bool: the transition's image belongs to an episode with at least one image
-    that no recorded transition matches (within ``SAME_TOL``)."""
-    if demos.n == 0:
-        return np.zeros(0, dtype=bool)
+    that no recorded transition matches (within ``SAME_TOL``); ``demos`` not empty."""
     data = np.hstack([demos.observations, demos.actions, demos.next_observations])
     images = np.hstack([img_obs, img_actions, img_next])
     tol = SAME_TOL * max(1.0, float(np.abs(data).max()))

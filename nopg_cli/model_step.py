@@ -49,14 +49,18 @@ def chain_runs(demos: Demos) -> np.ndarray:
     return run
 
 
+def windows(demos: Demos, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(span, last, keep), each (n,): the length of the window from t (≤ k), its last
+    transition, and whether ``coarsen`` keeps it — a full chain of k, or a shorter one that
+    a terminal state ends."""
+    span = np.minimum(chain_runs(demos), k)
+    last = np.arange(demos.n) + span - 1
+    return span, last, (span == k) | demos.terminated[last]
+
+
 def window_share(demos: Demos, k: int) -> float:
-    """The share of transitions that start a ``k``-step window ``coarsen`` keeps: a full
-    chain of k, or a shorter one that a terminal state ends."""
-    if demos.n == 0:
-        return 0.0
-    run = chain_runs(demos)
-    last = np.arange(demos.n) + np.minimum(run, k) - 1
-    return float(np.mean((run >= k) | demos.terminated[last]))
+    """The share of transitions that start a ``k``-step window ``coarsen`` keeps."""
+    return float(np.mean(windows(demos, k)[2])) if demos.n else 0.0
 
 
 def task_step(demos: Demos, k: int) -> int:
@@ -82,11 +86,8 @@ def coarsen(demos: Demos, k: int, gamma: float) -> Demos:
     if k == 1:
         return demos
     n = demos.n
-    run = chain_runs(demos)
-    span = np.minimum(run, k)
-    last = np.arange(n) + span - 1
+    span, last, keep = windows(demos, k)
     full = span == k
-    keep = full | demos.terminated[last]
     starts = np.flatnonzero(keep)
     # Without a full window every transition would run to its episode's end: no dynamics.
     if len(starts) < 2 or not full.any():

@@ -88,6 +88,16 @@ def demos_summary(parts: Sequence[Demos], merged: Demos | None = None) -> str:
 THIN_WARNING = 0.10
 
 
+def start_warning(distance: float, task: str = "TASK") -> str:
+    """fit's and eval's words for a start the data never reach (``START_DISTANCE_WARNING``)."""
+    return (
+        f"the task's start states lie {distance:.1f} state bandwidths (median) from the "
+        "nearest recorded state, so J_hat from there is a guess about states the data never "
+        f"reach; record episodes from the start (nopg record {task} --guide POLICY "
+        "starts where the policy needs data)"
+    )
+
+
 def eval_summary(name: str, summary: EvalSummary) -> str:
     """The eval table: measured returns next to the model's own predictions.
 
@@ -125,11 +135,7 @@ def eval_summary(name: str, summary: EvalSummary) -> str:
         rows.append(["start states to the data (state bandwidths)", num(s.start_distance)])
     out = f"{name}\n" + table(["", "value"], rows)
     if s.start_distance is not None and s.start_distance > START_DISTANCE_WARNING:
-        out += (
-            f"\nwarning: the task's start states lie {s.start_distance:.1f} state bandwidths "
-            "from the nearest recorded state: J_hat from there is a guess about states the "
-            "data never reach; record episodes from the start"
-        )
+        out += f"\nwarning: {start_warning(s.start_distance)}"
     if s.thin_mass is not None and s.thin_mass > THIN_WARNING:
         out += (
             f"\nwarning: the model predicts {100 * s.thin_mass:.0f}% of the policy's visits "

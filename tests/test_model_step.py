@@ -143,31 +143,6 @@ def test_coarse_model_step_sees_the_cart_pole_fall(cartpole_random) -> None:
     assert coarse["balance"] - coarse["topple"] > 0.05 * ceiling
 
 
-def test_cartpole_mirror_maps_the_dynamics_onto_themselves() -> None:
-    """The symmetry cartpole declares: from the mirrored state with the negated voltage the
-    env reaches the mirrored next state with the same reward and end."""
-    from nopg_cli.tasks import get_task
-
-    task = get_task("cartpole")
-    signs = np.asarray(task.mirror_signs)
-    rng = np.random.default_rng(0)
-    env = task.make_env()
-    try:
-        for _ in range(20):
-            state = rng.uniform([-1, -0.2, -1, -2], [1, 0.2, 1, 2])
-            volt = rng.uniform(-24, 24, size=1).astype(np.float32)
-            out = []
-            for st_, v in ((state, volt), (-state, -volt)):
-                env.reset(seed=0)
-                task.set_state(env, st_)
-                obs, r, term, *_ = env.step(v)
-                out.append((np.asarray(obs, dtype=np.float64), r, term))
-            np.testing.assert_allclose(out[1][0], out[0][0] * signs, atol=1e-6)
-            assert out[1][1] == pytest.approx(out[0][1]) and out[1][2] == out[0][2]
-    finally:
-        env.close()
-
-
 def test_mirrored_data_are_the_images_as_new_episodes() -> None:
     from nopg_cli.mirror import mirrored
 
@@ -182,29 +157,38 @@ def test_mirrored_data_are_the_images_as_new_episodes() -> None:
     assert coarsen(m, 3, 0.9).n == 2 * coarsen(d, 3, 0.9).n
 
 
-def test_pendulum_mirror_maps_the_dynamics_onto_themselves() -> None:
-    """The symmetry pendulum declares, against the env itself (θ̇ clipping and angle
-    wrapping included): the mirrored state and torque give the mirrored next observation
-    and the same reward."""
+# Per task: state ranges for set_state, the action's bound, draws, next-observation atol.
+MIRROR_CASES = {
+    "cartpole": (([-1, -0.2, -1, -2], [1, 0.2, 1, 2]), 24.0, 20, 1e-6),
+    "pendulum": (([-np.pi, -8.0], [np.pi, 8.0]), 2.0, 50, 1e-5),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MIRROR_CASES))
+def test_mirror_maps_the_dynamics_onto_themselves(name) -> None:
+    """The symmetry each task declares, against the env itself (pendulum's θ̇ clipping and
+    angle wrapping included): from the mirrored state with the negated action the env
+    gives the mirrored observations, the same reward and the same end."""
     from nopg_cli.tasks import get_task
 
-    task = get_task("pendulum")
+    (low, high), bound, draws, atol = MIRROR_CASES[name]
+    task = get_task(name)
     signs = np.asarray(task.mirror_signs)
     rng = np.random.default_rng(0)
     env = task.make_env()
     try:
-        for _ in range(50):
-            state = rng.uniform([-np.pi, -8.0], [np.pi, 8.0])
-            torque = rng.uniform(-2, 2, size=1).astype(np.float32)
+        for _ in range(draws):
+            state = rng.uniform(low, high)
+            action = rng.uniform(-bound, bound, size=1).astype(np.float32)
             out = []
-            for st_, u in ((state, torque), (-state, -torque)):
+            for st_, a in ((state, action), (-state, -action)):
                 env.reset(seed=0)
                 obs0 = task.set_state(env, st_)
-                obs, r, *_ = env.step(u)
-                out.append((obs0, np.asarray(obs, dtype=np.float64), r))
+                obs, r, term, *_ = env.step(a)
+                out.append((np.asarray(obs0), np.asarray(obs, dtype=np.float64), r, term))
             np.testing.assert_allclose(out[1][0], out[0][0] * signs, atol=1e-6)
-            np.testing.assert_allclose(out[1][1], out[0][1] * signs, atol=1e-5)
-            assert out[1][2] == pytest.approx(out[0][2], rel=1e-6)
+            np.testing.assert_allclose(out[1][1], out[0][1] * signs, atol=atol)
+            assert out[1][2] == pytest.approx(out[0][2], rel=1e-6) and out[1][3] == out[0][3]
     finally:
         env.close()
 
