@@ -43,6 +43,8 @@ SECTIONS = (
     ("guided", "15. Guided recording: data where the policy leaves its data"),
     ("trust_pendulum_mirror", "16. Trust, adopted: pendulum mirror images and 2-step model"),
     ("trust_pendulum_variants", "17. Trust, pendulum variants tried (5 seeds)"),
+    ("trust_restarts_random", "18. Trust, a candidate not adopted: three restarts on random data"),
+    ("trust_ensemble", "19. Trust, a dropped candidate: a bandwidth ensemble's lowest Ĵ"),
 )
 
 
