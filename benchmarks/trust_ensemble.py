@@ -4,9 +4,11 @@ For each cell of ``benchmarks.trust`` asked for, three fits on the same data, wi
 state bandwidths at ``FACTORS`` × cross-validation's (the action and support kernels as
 the default fit chooses them; ×1 is the default fit). Every member's policy is then rated
 by every member's model, and the ensemble keeps the policy whose *lowest* Ĵ is highest —
-a pessimistic choice among models that disagree where the data are thin. Each member is
-rolled out too, so the table shows the default (×1), the ensemble's choice, and whether
-any member would have worked (what a perfect chooser could reach).
+a pessimistic choice among models that disagree where the data are thin ("lowest"). A
+second rule, the highest *mean* Ĵ over the models ("mean"), was picked after the first
+run's outcomes and is tested on cells that run did not hold (``notes/trust_ensemble.md``).
+Each member is rolled out too, so the table shows the default (×1), each rule's choice,
+and whether any member would have worked (what a perfect chooser could reach).
 
     python -m benchmarks.trust_ensemble [--cases 6,8,3,4] [--seeds N] [--jobs N] [--out FILE]
 """
@@ -63,7 +65,6 @@ def run_cell(args: tuple[int, int, int]) -> dict:
             k = min(choose_k(first.rows, c.kl_delta), up.model.next_nb.k)
             rating[i, m] = up.evaluate(k, grad=False).j_hat
     fit_s = time.perf_counter() - t0
-    chosen = int(np.argmax(rating.min(axis=1)))
     members = []
     for pf in fits:
         data = build_eval_data(pf, task, episodes=task.eval_episodes, seed=0)
@@ -75,10 +76,17 @@ def run_cell(args: tuple[int, int, int]) -> dict:
         "case": index,
         "seed": seed,
         "rating": rating.tolist(),
-        "chosen": chosen,
         "members": members,
         "fit_s": fit_s,
     }
+
+
+def chosen(r: dict, rule: str) -> int:
+    """The member ``rule`` ("lowest" or "mean") keeps: the highest score of its ratings
+    (row: one policy, columns: the models)."""
+    rating = np.asarray(r["rating"])
+    score = rating.min(axis=1) if rule == "lowest" else rating.mean(axis=1)
+    return int(np.argmax(score))
 
 
 def weight(case) -> int:
@@ -94,35 +102,43 @@ def report(rows: list[dict], iterations: int) -> str:
     out = [
         f"{len({r['seed'] for r in rows})} seeds per cell, {iterations} updates, NOPG-D, "
         f"`FitConfig` defaults but the state bandwidths, × {', '.join(map(str, FACTORS))} "
-        "of cross-validation's (×1 is the default fit). 'ensemble' keeps the member whose "
-        "lowest Ĵ over the three models is highest; 'any member' counts seeds where some "
-        "member works (the best a chooser could do). Mean ± 95% t-interval over seeds; "
+        "of cross-validation's (×1 is the default fit). 'lowest' keeps the member whose "
+        "lowest Ĵ over the three models is highest, 'mean' the one whose mean Ĵ is (a rule "
+        "chosen after the first run: module docstring); 'any member' counts seeds where "
+        "some member works (the best a chooser could do). Mean ± 95% t-interval over seeds; "
         "per seed in brackets (steps for mountaincar, return otherwise)."
     ]
     header = [
         "case",
         "default (×1) works",
-        "ensemble's choice works",
+        "lowest's choice works",
+        "mean's choice works",
         "any member works",
         "default (×1)",
-        "ensemble's choice",
-        "member chosen (×)",
+        "lowest's choice",
+        "mean's choice",
+        "members chosen (×; lowest, mean)",
         "3 fits + ratings s",
     ]
     body = []
     for c in dict.fromkeys(r["case"] for r in rows):
         rs = sorted((r for r in rows if r["case"] == c), key=lambda r: r["seed"])
         mine = [r["members"][own] for r in rs]
-        pick = [r["members"][r["chosen"]] for r in rs]
+        low = [r["members"][chosen(r, "lowest")] for r in rs]
+        mean = [r["members"][chosen(r, "mean")] for r in rs]
         body.append(
             [
                 label(CASES[c]),
                 f"{sum(m['works'] for m in mine)}/{len(rs)}",
-                f"{sum(m['works'] for m in pick)}/{len(rs)}",
+                f"{sum(m['works'] for m in low)}/{len(rs)}",
+                f"{sum(m['works'] for m in mean)}/{len(rs)}",
                 f"{sum(any(m['works'] for m in r['members']) for r in rs)}/{len(rs)}",
                 f"{fmt_ci([m['metric'] for m in mine])} ({per_seed(mine)})",
-                f"{fmt_ci([m['metric'] for m in pick])} ({per_seed(pick)})",
-                " / ".join(f"{FACTORS[r['chosen']]:g}" for r in rs),
+                f"{fmt_ci([m['metric'] for m in low])} ({per_seed(low)})",
+                f"{fmt_ci([m['metric'] for m in mean])} ({per_seed(mean)})",
+                " / ".join(
+                    f"{FACTORS[chosen(r, 'lowest')]:g}, {FACTORS[chosen(r, 'mean')]:g}" for r in rs
+                ),
                 f"{np.mean([r['fit_s'] for r in rs]):.0f}",
             ]
         )
@@ -158,7 +174,7 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for r in run_cells(run_cell, cells, args.jobs, args.backend):
         rows.append(r)
-        what = f"{r['members']} chosen ×{FACTORS[r['chosen']]:g}, {r['fit_s']:.0f} s"
+        what = f"{r['members']} ratings {np.round(r['rating'], 1).tolist()}, {r['fit_s']:.0f} s"
         print(f"{label(CASES[r['case']])} seed {r['seed']}: {what}", file=sys.stderr, flush=True)
     title = "Trust, a candidate: a bandwidth ensemble's lowest Ĵ"
     write_report(args.out, title, report(rows, args.iterations), threads=1)
