@@ -10,7 +10,7 @@ run's outcomes and is tested on cells that run did not hold (``notes/trust_ensem
 Each member is rolled out too, so the table shows the default (×1), each rule's choice,
 and whether any member would have worked (what a perfect chooser could reach).
 
-    python -m benchmarks.trust_ensemble [--cases 6,8,3,4] [--seeds N] [--jobs N] [--out FILE]
+    python -m benchmarks.trust_ensemble [--quick] [--cases 6,8,3,4] [--seeds N] [--jobs N]
 """
 
 from __future__ import annotations
@@ -161,14 +161,17 @@ def report(rows: list[dict], iterations: int) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cases", default=DEFAULT_CASES, help="benchmarks.trust case indices")
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--iterations", type=int, default=500)
+    p.add_argument("--quick", action="store_true", help="one mountaincar cell, 1 seed, 20 updates")
+    p.add_argument("--cases", default=None, help=f"trust's case indices (default {DEFAULT_CASES})")
+    p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default 5; quick 1)")
+    p.add_argument("--iterations", type=int, default=None, help="updates (default 500)")
     add_cell_arguments(p)
     p.add_argument("--out", type=Path, default=RESULTS / "trust_ensemble.md")
     args = p.parse_args(argv)
-    cases = [int(i) for i in args.cases.split(",")]
-    cells = [(c, s, args.iterations) for c in cases for s in range(args.seeds)]
+    cases = [int(i) for i in (args.cases or ("3" if args.quick else DEFAULT_CASES)).split(",")]
+    seeds = args.seeds or (1 if args.quick else 5)
+    iterations = args.iterations or (20 if args.quick else 500)
+    cells = [(c, s, iterations) for c in cases for s in range(seeds)]
     # Longest cells first (as ``benchmarks.trust``), so the pool's last cell is a short one.
     cells.sort(key=lambda x: -weight(CASES[x[0]]))
     rows = []
@@ -177,7 +180,7 @@ def main(argv: list[str] | None = None) -> None:
         what = f"{r['members']} ratings {np.round(r['rating'], 1).tolist()}, {r['fit_s']:.0f} s"
         print(f"{label(CASES[r['case']])} seed {r['seed']}: {what}", file=sys.stderr, flush=True)
     title = "Trust, a candidate: a bandwidth ensemble's lowest Ĵ"
-    write_report(args.out, title, report(rows, args.iterations), threads=1)
+    write_report(args.out, title, report(rows, iterations), threads=1)
     print(f"wrote {args.out}")
 
 

@@ -26,11 +26,18 @@ QUICK = [
     ("benchmarks.speed", []),
     ("benchmarks.speed", ["--variant", "s", "--sizes", "1000"]),
     ("benchmarks.trust", ["--jobs", "1"]),
+    ("benchmarks.trust_ensemble", ["--jobs", "1"]),
     ("benchmarks.whole_fit", []),
     ("benchmarks.solvers", []),
     ("benchmarks.guided", ["--jobs", "1"]),
 ]
-NO_PLOTS = ("benchmarks.speed", "benchmarks.trust", "benchmarks.whole_fit", "benchmarks.solvers")
+NO_PLOTS = (
+    "benchmarks.speed",
+    "benchmarks.trust",
+    "benchmarks.trust_ensemble",
+    "benchmarks.whole_fit",
+    "benchmarks.solvers",
+)
 
 
 @pytest.mark.parametrize(("module", "extra"), QUICK, ids=[m + " ".join(e) for m, e in QUICK])
