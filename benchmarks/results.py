@@ -45,6 +45,7 @@ SECTIONS = (
     ("trust_pendulum_variants", "17. Trust, pendulum variants tried (5 seeds)"),
     ("trust_restarts_random", "18. Trust, a candidate not adopted: three restarts on random data"),
     ("trust_ensemble", "19. Trust, a dropped candidate: a bandwidth ensemble's lowest Ĵ"),
+    ("trust_ensemble_fresh", "20. Trust, the bandwidth ensemble on the other cells (both rules)"),
 )
 
 
