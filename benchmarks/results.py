@@ -46,6 +46,7 @@ SECTIONS = (
     ("trust_restarts_random", "18. Trust, a candidate not adopted: three restarts on random data"),
     ("trust_ensemble", "19. Trust, a dropped candidate: a bandwidth ensemble's lowest Ĵ"),
     ("trust_ensemble_fresh", "20. Trust, the bandwidth ensemble on the other cells (both rules)"),
+    ("trust_10seeds", "21. Trust, two failing cells on 10 seeds (the default)"),
 )
 
 
