@@ -27,7 +27,7 @@ test-fast: install
 lint: install
 	$(VENV)/bin/ruff check nopg_cli tests benchmarks
 	$(VENV)/bin/ruff format --check nopg_cli tests benchmarks
-	$(VENV)/bin/mypy nopg_cli
+	$(VENV)/bin/mypy nopg_cli benchmarks
 
 # The main job end to end on the built-in default: scripted mountaincar demonstrations,
 # their summary, a NOPG-D policy fitted on them, its evaluation (out.rrd, PNG maps) and its

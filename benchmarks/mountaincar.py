@@ -85,10 +85,12 @@ def run_one(episodes: int, seed: int, iterations: int, eval_episodes: int) -> Ru
     fit_s = time.perf_counter() - t0
     evals = rollout(task, policy_actions(pf.net), eval_episodes)
     bc = rollout(task, policy_actions(behaviour_cloning(demos, task, seed)), eval_episodes)
+    meta = pf.metadata
+    assert meta.k is not None and meta.j_hat is not None and meta.gamma is not None  # fitted
     stats = {
         "n": demos.n,
-        "k": pf.metadata.k,
-        "model_steps": model_steps(float(pf.metadata.j_hat), float(pf.metadata.gamma)),
+        "k": meta.k,
+        "model_steps": model_steps(float(meta.j_hat), float(meta.gamma)),
         "demo_steps": float(lengths.mean()),
         "demo_success": float(np.mean(demos.terminated[np.cumsum(lengths) - 1])),
         "steps": float(np.mean([e.length for e in evals])),

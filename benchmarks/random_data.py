@@ -174,6 +174,7 @@ def run_cell(task: Task, method: str, n: int, seed: int, iterations: int | None)
         if iterations is not None:
             cfg = replace(cfg, iterations=iterations)
         pf, state = run_fit(demos, task, cfg, progress=False)
+        assert pf.metadata.k is not None and pf.metadata.j_hat is not None  # a fit sets both
         net, k, stop = pf.net, int(pf.metadata.k), state.stop_reason
         j_hat = float(pf.metadata.j_hat)
     fit_s = time.perf_counter() - t0

@@ -106,6 +106,8 @@ def run_cell(args: tuple[Case, int, str, int]) -> dict:
     fit_s = time.perf_counter() - t0
     data = build_eval_data(pf, task, episodes=task.eval_episodes, seed=0)
     s = data.summary
+    meta = pf.metadata
+    assert meta.j_hat is not None and meta.support is not None  # a fitted policy has both
     assert s.return_mean is not None and s.length_mean is not None
     assert s.discounted_mean is not None
     eval_flags = {
@@ -125,9 +127,9 @@ def run_cell(args: tuple[Case, int, str, int]) -> dict:
         "return": s.return_mean,
         "steps": s.length_mean,
         "success": s.success_rate,
-        "j_hat": float(pf.metadata.j_hat),
+        "j_hat": float(meta.j_hat),
         "discounted": s.discounted_mean,
-        "off_data": float(pf.metadata.support.off_data or 0.0),
+        "off_data": float(meta.support.off_data or 0.0),
         "fit_flag": bool(pf.metadata.warnings),
         "eval_flag": any(eval_flags.values()),
         "eval_flags": [k for k, v in eval_flags.items() if v],
