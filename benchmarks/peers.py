@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.cells import add_cell_arguments, run_cells
-from benchmarks.common import RESULTS, fmt_ci, record, table, write_report
-from benchmarks.trust import CASES, QUICK_CASES, Case, label, run_cell, works
+from benchmarks.common import RESULTS, fmt_ci, table, write_report
+from benchmarks.trust import CASES, QUICK_CASES, Case, case_demos, label, run_cell, works
 
 PEERS = ("BC", "TD3+BC", "IQL", "CQL")
 NOPG = "NOPG-D"
@@ -59,13 +59,9 @@ def run_peer(case: Case, seed: int, name: str, steps: int) -> dict:
     from d3rlpy.logging import NoopAdapterFactory
 
     from nopg_cli.evaluate import rollout
-    from nopg_cli.tasks import get_task
 
     torch.set_num_threads(1)
-    task = get_task(case.task)
-    noise = task.noise_std if case.noise is None else case.noise
-    how = {"episodes": case.size} if case.source == "script" else {"samples": case.size}
-    demos = record(task, case.source, seed, noise=noise, **how)
+    task, demos = case_demos(case, seed)
     # Keyboard actions (−1 / 0 / +1) would make d3rlpy guess a discrete action space.
     dataset = d3rlpy.dataset.MDPDataset(
         action_space=d3rlpy.constants.ActionSpace.CONTINUOUS,

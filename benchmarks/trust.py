@@ -86,6 +86,21 @@ def works(task: str, episodes) -> bool:
     return all(e.length >= 10_000 for e in episodes)
 
 
+def case_demos(case: Case, seed: int):
+    """The case's task and the data it records with ``seed`` (in process)."""
+    from nopg_cli.tasks import get_task
+
+    task = get_task(case.task)
+    noise = task.noise_std if case.noise is None else case.noise
+    how = {"episodes": case.size} if case.source == "script" else {"samples": case.size}
+    return task, record(task, case.source, seed, noise=noise, **how)
+
+
+def weight(case: Case) -> int:
+    """A cell's rough cost, to start the longest first (the pool's last cell is short)."""
+    return case.size * (10 if case.task != "mountaincar" else 1000)
+
+
 def run_cell(args: tuple[Case, int, str, int]) -> dict:
     import torch
 
@@ -93,13 +108,9 @@ def run_cell(args: tuple[Case, int, str, int]) -> dict:
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     from nopg_cli.evaluate import build_eval_data
     from nopg_cli.fit import FitConfig, run_fit
-    from nopg_cli.tasks import get_task
 
     case, seed, setting, iterations = args
-    task = get_task(case.task)
-    noise = task.noise_std if case.noise is None else case.noise
-    how = {"episodes": case.size} if case.source == "script" else {"samples": case.size}
-    demos = record(task, case.source, seed, noise=noise, **how)
+    task, demos = case_demos(case, seed)
     cfg = replace(FitConfig(seed=seed, **SETTINGS[setting]), iterations=iterations)
     t0 = time.perf_counter()
     pf, _ = run_fit(demos, task, cfg, progress=False)
@@ -122,7 +133,7 @@ def run_cell(args: tuple[Case, int, str, int]) -> dict:
         "case": case,
         "seed": seed,
         "setting": setting,
-        "chosen": pf.metadata.selection["chosen"],
+        "chosen": meta.selection["chosen"],
         "works": works(case.task, data.episodes),
         "return": s.return_mean,
         "steps": s.length_mean,
@@ -130,10 +141,10 @@ def run_cell(args: tuple[Case, int, str, int]) -> dict:
         "j_hat": float(meta.j_hat),
         "discounted": s.discounted_mean,
         "off_data": float(meta.support.off_data or 0.0),
-        "fit_flag": bool(pf.metadata.warnings),
+        "fit_flag": bool(meta.warnings),
         "eval_flag": any(eval_flags.values()),
         "eval_flags": [k for k, v in eval_flags.items() if v],
-        "fit_flags": list(pf.metadata.warnings),
+        "fit_flags": list(meta.warnings),
         "fit_s": fit_s,
     }
 
@@ -234,8 +245,7 @@ def main(argv: list[str] | None = None) -> None:
     if unknown:
         p.error(f"unknown settings {unknown}")
     cells = [(c, s, name, iterations) for c in cases for name in settings for s in range(seeds)]
-    # Longest cells first, so the pool's last cell is a short one.
-    cells.sort(key=lambda x: -x[0].size * (10 if x[0].task != "mountaincar" else 1000))
+    cells.sort(key=lambda x: -weight(x[0]))
     rows = []
     for r in run_cells(run_cell, cells, args.jobs, args.backend):
         rows.append(r)

@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.cells import add_cell_arguments, run_cells
-from benchmarks.common import RESULTS, fmt_ci, record, table, write_report
-from benchmarks.trust import CASES, label, works
+from benchmarks.common import RESULTS, fmt_ci, table, write_report
+from benchmarks.trust import CASES, case_demos, label, weight, works
 
 FACTORS = (0.7, 1.0, 1.4)
 DEFAULT_CASES = "6,8,3,4"  # the cells where the default fails some seed (results/trust.md)
@@ -40,14 +40,10 @@ def run_cell(args: tuple[int, int, int]) -> dict:
     from nopg_cli.evaluate import build_eval_data
     from nopg_cli.fit import FitConfig, Updater, prepare, run_fit
     from nopg_cli.nopg.sparse import choose_k
-    from nopg_cli.tasks import get_task
 
     index, seed, iterations = args
     case = CASES[index]
-    task = get_task(case.task)
-    noise = task.noise_std if case.noise is None else case.noise
-    how = {"episodes": case.size} if case.source == "script" else {"samples": case.size}
-    demos = record(task, case.source, seed, noise=noise, **how)
+    task, demos = case_demos(case, seed)
     base = FitConfig(seed=seed, iterations=iterations)
     ref = prepare(demos, task, base, np.random.default_rng(seed))
     t0 = time.perf_counter()
@@ -87,10 +83,6 @@ def chosen(r: dict, rule: str) -> int:
     rating = np.asarray(r["rating"])
     score = rating.min(axis=1) if rule == "lowest" else rating.mean(axis=1)
     return int(np.argmax(score))
-
-
-def weight(case) -> int:
-    return case.size * (10 if case.task != "mountaincar" else 1000)
 
 
 def per_seed(members: list[dict]) -> str:
@@ -172,7 +164,6 @@ def main(argv: list[str] | None = None) -> None:
     seeds = args.seeds or (1 if args.quick else 5)
     iterations = args.iterations or (20 if args.quick else 500)
     cells = [(c, s, iterations) for c in cases for s in range(seeds)]
-    # Longest cells first (as ``benchmarks.trust``), so the pool's last cell is a short one.
     cells.sort(key=lambda x: -weight(CASES[x[0]]))
     rows = []
     for r in run_cells(run_cell, cells, args.jobs, args.backend):
