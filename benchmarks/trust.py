@@ -68,6 +68,8 @@ SETTINGS: dict[str, dict] = {
     "no mirror, step 2": {"mirror": False, "model_step": 2},
     "mirror, step 3": {"model_step": 3},
     "mirror, step 4": {"model_step": 4},
+    # The support kernel with the full action widening (``FitConfig.support_widening``).
+    "support widening 1": {"support_widening": 1.0},
 }
 DEFAULT_SETTINGS = ("default (pessimism 1)", "Eq. 34 (pessimism 0)")
 
