@@ -6,16 +6,22 @@ Each cell is one seed of one experiment and one arm, run as the loop a user live
 record a small start, then round after round fit (NOPG-D, ``FitConfig`` defaults), run
 ``nopg eval``'s rollouts, and record one more batch — *guided*: from the start states the
 fitted policy's rollouts leave the data at (``nopg_cli.guide``), *unguided*: from the
-task's usual starts, *policy drives*: from the usual starts, the fitted policy acting
-until its action is unsupported, then the source (``--policy-drives``). The arms of a seed
-share the first batch; each arm's extra batches come from the same seeded random stream.
+task's usual starts, *failure starts*: from the usual starts the fitted policy failed from
+(``find_gaps``' starts="failure"), *policy drives*: from the usual starts, the fitted
+policy acting until its action is unsupported, then the source (``--policy-drives``). The
+arms of a seed share the first batch; each arm's extra batches come from the same seeded
+random stream.
 
 - mountaincar: 1 scripted demonstration (task noise) to start, +1 per round, up to 6;
   the target is ≤ 150 mean steps over the 20 evaluation episodes, every one at the flag;
+- mountaincar-stalls: the issue's stall-prone case — per seed, the data of one cell where
+  the trust benchmark's default fit fails (``STALLS``), then +1 demonstration per round
+  with that cell's noise, up to +5; the same target;
 - cartpole: 500 random samples to start, +500 per round, up to 2 000; the target is all
   5 evaluation episodes balancing 10⁴ steps.
 
     python -m benchmarks.guided [--quick] [--seeds N] [--jobs N] [--experiments a,b]
+        [--arms a,b] [--out FILE]
 """
 
 from __future__ import annotations
@@ -41,14 +47,26 @@ class Experiment:
     step: int  # added per round
     rounds: int  # fits
     unit: str
+    # Instead of ``first`` from the seed: per seed, the data of one (``trust.CASES`` index,
+    # seed) cell, fitted with that seed, and the extra batches with that case's noise.
+    from_trust: tuple[tuple[int, int], ...] = ()
 
 
+# The trust benchmark's default fits that fail, on 5 and 10 seeds (results/trust.md,
+# trust_10seeds.md): 4 demos with the task's noise, seed 2 (266 steps, one episode short of
+# the flag); noise-free 2 demos, seeds 3, 7 (stalls, 500 steps) and 9 (339, 4 of 20 short);
+# noise-free 4 demos, seed 4 (277, short).
+STALLS = ((1, 2), (3, 3), (3, 7), (3, 9), (4, 4))
 EXPERIMENTS = {
     "mountaincar": Experiment("mountaincar", "script", 1, 1, 6, "demos"),
+    "mountaincar-stalls": Experiment("mountaincar", "script", 0, 1, 6, "extra demos", STALLS),
     "cartpole": Experiment("cartpole", "random", 500, 500, 4, "samples"),
 }
 QUICK = {"mountaincar": Experiment("mountaincar", "script", 1, 1, 2, "demos")}
-ARMS = ("unguided", "guided", "policy drives")
+# "failure starts": the guide's variant that starts where a failed rollout started
+# (``guide.find_gaps``' starts="failure").
+ARMS = ("unguided", "guided", "failure starts", "policy drives")
+COLOURS = ("tab:grey", "tab:blue", "tab:green", "tab:orange")
 MC_TARGET_STEPS = 150.0
 
 
@@ -61,10 +79,9 @@ def reached(task: str, episodes) -> bool:
     return all(e.length >= 10_000 for e in episodes)
 
 
-def batch(task, ex: Experiment, count: int, rng, guide):
+def batch(task, ex: Experiment, count: int, rng, guide, noise: float):
     from nopg_cli.record import headless
 
-    noise = task.noise_std if ex.source == "script" else 0.0
     if ex.source == "script":
         return list(headless.script_episodes(task, count, noise, rng, guide))
     return list(headless.random_episodes(task, count, noise, rng, guide))
@@ -85,13 +102,20 @@ def run_cell(args: tuple[str, Experiment, int, str, int]) -> dict:
     name, ex, seed, arm, iterations = args
     task = get_task(ex.task)
     noise = task.noise_std if ex.source == "script" else 0.0
+    fit_seed, first_count = seed, ex.first
+    if ex.from_trust:  # the trust cell's own recording (``trust.case_demos``) and fit seed
+        from benchmarks.trust import CASES
+
+        case, fit_seed = CASES[ex.from_trust[seed][0]], ex.from_trust[seed][1]
+        noise = task.noise_std if case.noise is None else case.noise
+        first_count = case.size
     meta = session_metadata(task, source=ex.source, action_noise_std=noise, seed=seed, fps=0.0)
-    first = batch(task, ex, ex.first, np.random.default_rng(seed), None)
-    rng = np.random.default_rng([seed, 1])  # the extra batches' stream, the same for both arms
+    first = batch(task, ex, first_count, np.random.default_rng(fit_seed), None, noise)
+    rng = np.random.default_rng([seed, 1])  # the extra batches' stream, the same for each arm
     eps, rounds, t0 = list(first), [], time.perf_counter()
     for r in range(ex.rounds):
         demos = from_episodes(eps, meta)
-        cfg = replace(FitConfig(seed=seed), iterations=iterations)
+        cfg = replace(FitConfig(seed=fit_seed), iterations=iterations)
         pf, _ = run_fit(demos, task, cfg, progress=False)
         data = build_eval_data(pf, task, episodes=task.eval_episodes, seed=0)
         rounds.append(
@@ -107,9 +131,10 @@ def run_cell(args: tuple[str, Experiment, int, str, int]) -> dict:
             break
         guide = None
         if arm != "unguided":
-            guide = make_guide(pf, task, rollouts=data.episodes)
+            starts = "failure" if arm == "failure starts" else "gap"
+            guide = make_guide(pf, task, rollouts=data.episodes, starts=starts)
             guide.drives = arm == "policy drives"
-        eps += batch(task, ex, ex.step, rng, guide)
+        eps += batch(task, ex, ex.step, rng, guide, noise)
     return {"name": name, "seed": seed, "arm": arm, "rounds": rounds,
             "seconds": time.perf_counter() - t0}  # fmt: skip
 
@@ -122,8 +147,10 @@ def plot(rows: list[dict], experiments: dict[str, Experiment], path: Path) -> No
     fig = figure((6.4 * len(experiments), 4.4))
     axes = fig.subplots(1, len(experiments), squeeze=False)[0]
     for ax, (name, ex) in zip(axes, experiments.items(), strict=True):
-        for arm, colour in zip(ARMS, ("tab:grey", "tab:blue", "tab:orange"), strict=True):
+        for arm, colour in zip(ARMS, COLOURS, strict=True):
             rs = [r for r in rows if r["name"] == name and r["arm"] == arm]
+            if not rs:
+                continue
             for i, r in enumerate(rs):
                 x = [q["size"] for q in r["rounds"]]
                 y = [q["steps"] for q in r["rounds"]]
@@ -150,7 +177,14 @@ def report(rows: list[dict], experiments: dict[str, Experiment], seeds: int, png
         sizes = [ex.first + r * ex.step for r in range(ex.rounds)]
         header = ["arm", *(f"{q} {ex.unit}" for q in sizes), f"{ex.unit} to the target, per seed"]
         body, reach = [], {}
-        for arm in ARMS:
+        arms = [a for a in ARMS if any(r["name"] == name and r["arm"] == a for r in rows)]
+        if ex.from_trust:
+            out.append(
+                f"## {name}\n\nSeed i starts from the trust benchmark's failing cell "
+                f"`trust.CASES`[c] with seed s, (c, s) = {', '.join(map(str, ex.from_trust))}"
+                " (`STALLS`); '+0' is that cell's own fit."
+            )
+        for arm in arms:
             rs = sorted((r for r in rows if r["name"] == name and r["arm"] == arm),
                         key=lambda r: r["seed"])  # fmt: skip
             cols = list(zip(*[r["rounds"] for r in rs], strict=True))
@@ -162,10 +196,10 @@ def report(rows: list[dict], experiments: dict[str, Experiment], seeds: int, png
             ]
             firsts = " / ".join("never" if v is None else str(v) for v in reach[arm])
             body.append([arm, *cells, firsts])
-        out.append(f"## {name}\n\n" + table(header, body))
+        out.append(table(header, body) if ex.from_trust else f"## {name}\n\n" + table(header, body))
         inf = ex.first + ex.rounds * ex.step  # "never" counts as one batch beyond the last
         u = [inf if v is None else v for v in reach["unguided"]]
-        for arm in ARMS[1:]:
+        for arm in arms[1:]:
             g = [inf if v is None else v for v in reach[arm]]
             fewer = sum(a < b for a, b in zip(g, u, strict=True))
             same = sum(a == b for a, b in zip(g, u, strict=True))
@@ -183,6 +217,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default 5; quick 1)")
     p.add_argument("--iterations", type=int, default=None, help="updates per fit (default 500)")
     p.add_argument("--experiments", default=None, help=f"comma-separated, from {list(EXPERIMENTS)}")
+    p.add_argument("--arms", default=None, help=f"comma-separated, from {list(ARMS)} (all)")
     add_cell_arguments(p)
     p.add_argument("--out", type=Path, default=None, help="report path")
     p.add_argument("--plots", type=Path, default=RESULTS, help="folder for the PNG")
@@ -193,8 +228,14 @@ def main(argv: list[str] | None = None) -> None:
     if args.experiments:
         experiments = {k: EXPERIMENTS[k] for k in args.experiments.split(",")}
     out = args.out or (RESULTS / "guided.md")
+    arms = ARMS if args.arms is None else tuple(a.strip() for a in args.arms.split(","))
+    if "unguided" not in arms or set(arms) - set(ARMS):
+        p.error(f"--arms: from {list(ARMS)}, unguided among them (the baseline)")
+    for n, ex in experiments.items():
+        if ex.from_trust and seeds > len(ex.from_trust):
+            p.error(f"{n} has {len(ex.from_trust)} start cells, not {seeds} seeds")
     cells = [(n, ex, s, arm, iterations) for n, ex in experiments.items()
-             for s in range(seeds) for arm in ARMS]  # fmt: skip
+             for s in range(seeds) for arm in arms]  # fmt: skip
     cells.sort(key=lambda c: c[0] != "cartpole")  # the long ones first
     rows = []
     for r in run_cells(run_cell, cells, args.jobs, args.backend):
@@ -203,7 +244,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{r['name']} seed {r['seed']} {r['arm']}: {steps} ({r['seconds']:.0f} s)",
               file=sys.stderr, flush=True)  # fmt: skip
     args.plots.mkdir(parents=True, exist_ok=True)
-    png = args.plots / "guided.png"
+    png = args.plots / (out.stem + ".png")
     plot(rows, experiments, png)
     write_report(out, "Guided recording", report(rows, experiments, seeds, png.name), threads=1)
     print(f"wrote {out} and {png}")

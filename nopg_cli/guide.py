@@ -33,6 +33,8 @@ if TYPE_CHECKING:
 
 DEFAULTS = FitConfig()
 GAP_U = 0.5  # a state is a gap where half or more of the policy's action is unsupported
+# Where a failed rollout asks for data: at its first unsupported state, or at its start.
+GAP_STARTS = ("gap", "failure")
 
 
 @dataclass(frozen=True)
@@ -129,11 +131,16 @@ class Guide:
     # DAgger-style: instead of starting at a gap, the policy drives each episode from the
     # usual start until its own action is unsupported, and the source takes over there.
     drives: bool = False
+    starts: str = "gap"  # ``find_gaps``' rule for failed rollouts: GAP_STARTS
+
+    def __post_init__(self) -> None:
+        if self.starts not in GAP_STARTS:
+            raise NopgError(f"guide starts must be one of {', '.join(GAP_STARTS)}")
 
     def add(self, states: np.ndarray, actions: np.ndarray) -> None:
         """Count newly recorded (states, actions) as data and re-judge the gaps."""
         self.model = self.model.with_data(states, actions)
-        self.gaps = find_gaps(self.model, self.paths, self.failed)
+        self.gaps = find_gaps(self.model, self.paths, self.failed, self.starts)
 
     def add_episode(self, ep: EpisodeBuffer) -> None:
         """``add`` a recorded episode's (states, actions)."""
@@ -164,17 +171,23 @@ class Guide:
         return gap
 
 
-def find_gaps(model: SupportModel, paths: list[np.ndarray], failed: list[bool]) -> list[Gap]:
+def find_gaps(
+    model: SupportModel, paths: list[np.ndarray], failed: list[bool], starts: str = "gap"
+) -> list[Gap]:
     """The first unsupported state of each rollout, most needed first. A failed rollout
     that never leaves the data gives its last state, where it lingers (a stalled car, the
     pendulum hanging): the data are there but show nothing better to do from it. A
-    successful one without any gives no gap."""
+    successful one without any gives no gap. ``starts="failure"``: a failed rollout gives
+    its own start instead, so the next episode shows the whole task from a start the
+    policy fails from (benchmarks/notes/guided.md)."""
     out = []
     for i, (path, bad) in enumerate(zip(paths, failed, strict=True)):
         states = path[:-1]
         u = model.unsupported(states)
         over = np.flatnonzero(u >= GAP_U)
-        if len(over):
+        if bad and starts == "failure" and len(u):
+            j = 0
+        elif len(over):
             j = int(over[0])
         elif bad and len(u):
             j = len(u) - 1
@@ -191,6 +204,7 @@ def make_guide(
     episodes: int | None = None,
     seed: int = 0,
     rollouts: list[Episode] | None = None,
+    starts: str = "gap",
 ) -> Guide:
     """Roll the policy out ``episodes`` times (the task's evaluation protocol; or take the
     ``rollouts`` eval already made) and find its gaps. ``NopgError`` if the file is for
@@ -207,7 +221,8 @@ def make_guide(
         rollouts = rollout(task, policy_actions(pf.net), episodes or task.eval_episodes, seed)
     paths = [e.observations for e in rollouts]
     failed = [e.success is False for e in rollouts]
-    return Guide(model=model, paths=paths, failed=failed, gaps=find_gaps(model, paths, failed))
+    gaps = find_gaps(model, paths, failed, starts)
+    return Guide(model=model, paths=paths, failed=failed, gaps=gaps, starts=starts)
 
 
 def support_grid(

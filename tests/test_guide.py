@@ -12,6 +12,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from nopg_cli.demos import load_demos
+from nopg_cli.errors import NopgError
 from nopg_cli.fit import FitConfig, run_fit
 from nopg_cli.guide import GAP_U, find_gaps, make_guide, support_model
 from nopg_cli.policy import load_policy, save_policy
@@ -44,6 +45,26 @@ def test_gaps_are_where_the_policy_first_acts_without_support(mc_guide_policy):
             assert g.failed and g.step == len(u) - 1
     keys = [(not g.failed, g.step) for g in guide.gaps]
     assert keys == sorted(keys)
+
+
+def test_failure_starts_propose_where_failed_rollouts_began(mc_guide_policy):
+    """starts="failure": each failed rollout's gap is its own start state, ahead of the
+    successful rollouts' departures, which stay as the default finds them."""
+    _, pf, task = mc_guide_policy
+    gap_guide = make_guide(pf, task, episodes=6, seed=0)
+    guide = make_guide(pf, task, episodes=6, seed=0, starts="failure")
+    assert any(guide.failed), "a one-demonstration policy should fail some rollout"
+    failed = [g for g in guide.gaps if g.failed]
+    assert sorted(g.episode for g in failed) == [i for i, f in enumerate(guide.failed) if f]
+    for g in failed:
+        assert g.step == 0 and np.array_equal(g.state, guide.paths[g.episode][0])
+    assert guide.gaps[: len(failed)] == failed
+    others = [(g.episode, g.step) for g in guide.gaps if not g.failed]
+    assert others == [(g.episode, g.step) for g in gap_guide.gaps if not g.failed]
+    guide.add(guide.model.states[:3], guide.model.actions[:3].numpy())  # re-judged: same rule
+    assert all(g.step == 0 for g in guide.gaps if g.failed)
+    with pytest.raises(NopgError, match="guide starts"):
+        dataclasses.replace(guide, starts="middle")
 
 
 def test_data_where_the_policy_acts_closes_its_gaps(mc_guide_policy):
@@ -194,7 +215,6 @@ def test_keyboard_takeover_is_recorded(mc_guide_policy, tmp_path):
 
 def test_policy_steps_survive_merging_and_are_checked(tmp_path, raw_npz):
     from nopg_cli.demos import EpisodeBuffer, from_episodes, merge_demos, save_demos
-    from nopg_cli.errors import NopgError
     from nopg_cli.record.session import session_metadata
 
     task = get_task("mountaincar")
