@@ -47,6 +47,10 @@ SECTIONS = (
     ("trust_ensemble", "19. Trust, a dropped candidate: a bandwidth ensemble's lowest Ĵ"),
     ("trust_ensemble_fresh", "20. Trust, the bandwidth ensemble on the other cells (both rules)"),
     ("trust_10seeds", "21. Trust, two failing cells on 10 seeds (the default)"),
+    (
+        "trust_support_widening",
+        "22. Trust, a candidate not adopted: the full widening in the support kernel (cart-pole)",
+    ),
 )
 
 
