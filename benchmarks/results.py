@@ -51,6 +51,8 @@ SECTIONS = (
         "trust_support_widening",
         "22. Trust, a candidate not adopted: the full widening in the support kernel (cart-pole)",
     ),
+    ("guided_stalls", "23. Guided recording from the stall-prone case (the trust cells that fail)"),
+    ("guided_failure_starts", "24. Guided recording, a variant: starts where a rollout failed"),
 )
 
 
