@@ -104,10 +104,10 @@ def run_cell(args: tuple[str, Experiment, int, str, int]) -> dict:
     noise = task.noise_std if ex.source == "script" else 0.0
     fit_seed, first_count = seed, ex.first
     if ex.from_trust:  # the trust cell's own recording (``trust.case_demos``) and fit seed
-        from benchmarks.trust import CASES
+        from benchmarks.trust import CASES, case_noise
 
         case, fit_seed = CASES[ex.from_trust[seed][0]], ex.from_trust[seed][1]
-        noise = task.noise_std if case.noise is None else case.noise
+        noise = case_noise(case, task)
         first_count = case.size
     meta = session_metadata(task, source=ex.source, action_noise_std=noise, seed=seed, fps=0.0)
     first = batch(task, ex, first_count, np.random.default_rng(fit_seed), None, noise)
@@ -178,11 +178,12 @@ def report(rows: list[dict], experiments: dict[str, Experiment], seeds: int, png
         header = ["arm", *(f"{q} {ex.unit}" for q in sizes), f"{ex.unit} to the target, per seed"]
         body, reach = [], {}
         arms = [a for a in ARMS if any(r["name"] == name and r["arm"] == a for r in rows)]
+        heading = f"## {name}\n\n"
         if ex.from_trust:
-            out.append(
-                f"## {name}\n\nSeed i starts from the trust benchmark's failing cell "
+            heading += (
+                "Seed i starts from the trust benchmark's failing cell "
                 f"`trust.CASES`[c] with seed s, (c, s) = {', '.join(map(str, ex.from_trust))}"
-                " (`STALLS`); '+0' is that cell's own fit."
+                " (`STALLS`); '+0' is that cell's own fit.\n\n"
             )
         for arm in arms:
             rs = sorted((r for r in rows if r["name"] == name and r["arm"] == arm),
@@ -196,7 +197,7 @@ def report(rows: list[dict], experiments: dict[str, Experiment], seeds: int, png
             ]
             firsts = " / ".join("never" if v is None else str(v) for v in reach[arm])
             body.append([arm, *cells, firsts])
-        out.append(table(header, body) if ex.from_trust else f"## {name}\n\n" + table(header, body))
+        out.append(heading + table(header, body))
         inf = ex.first + ex.rounds * ex.step  # "never" counts as one batch beyond the last
         u = [inf if v is None else v for v in reach["unguided"]]
         for arm in arms[1:]:

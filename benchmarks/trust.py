@@ -88,12 +88,17 @@ def works(task: str, episodes) -> bool:
     return all(e.length >= 10_000 for e in episodes)
 
 
+def case_noise(case: Case, task) -> float:
+    """The action noise the case records with: its own, or else the task's."""
+    return task.noise_std if case.noise is None else case.noise
+
+
 def case_demos(case: Case, seed: int):
     """The case's task and the data it records with ``seed`` (in process)."""
     from nopg_cli.tasks import get_task
 
     task = get_task(case.task)
-    noise = task.noise_std if case.noise is None else case.noise
+    noise = case_noise(case, task)
     how = {"episodes": case.size} if case.source == "script" else {"samples": case.size}
     return task, record(task, case.source, seed, noise=noise, **how)
 
