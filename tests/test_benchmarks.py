@@ -29,6 +29,7 @@ QUICK = [
     ("benchmarks.trust_ensemble", ["--jobs", "1"]),
     ("benchmarks.whole_fit", []),
     ("benchmarks.solvers", []),
+    ("benchmarks.skeleton", []),
     ("benchmarks.guided", ["--jobs", "1"]),
 ]
 NO_PLOTS = (
@@ -37,6 +38,7 @@ NO_PLOTS = (
     "benchmarks.trust_ensemble",
     "benchmarks.whole_fit",
     "benchmarks.solvers",
+    "benchmarks.skeleton",
 )
 
 

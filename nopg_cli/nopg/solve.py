@@ -21,23 +21,27 @@ fewer iterations.
 
 Krylov methods need about log(1/rtol)/(1 − γ) products for Λ's disk-shaped spectrum, so a
 fit preconditions them with an incomplete LU of a *skeleton* of Λ (``SkeletonILU``):
-Λₘ = I − γPₘ, where Pₘ keeps the m = 8 largest entries of each row of P̂, renormalised.
+Λₘ = I − γPₘ, where Pₘ keeps the m largest entries of each row of P̂, renormalised
+(m = k/6 within [8, 16]: ``skeleton_size``).
 Pₘ is a local averaging operator like P̂, so it shares the slow, smooth modes that make Λ
 ill-conditioned (eigenvalues near 1 − γ); what it misses is rough, which Λ does not amplify.
 Its rows and columns are first put in reverse Cuthill–McKee order (neighbours in state
 space next to each other), which keeps the factors banded: at 10⁵ rows × 124 entries the
 ILU (drop tolerance 1e-2) builds in 0.7 s, against 1.4 s for the skeleton in SuperLU's own
-COLAMD order and 205 s for an ILU of the full Λ. It is rebuilt from the current P̂ every 10
-updates, so it never goes stale. Each solve starts from a quadratic extrapolation of the
-last three solutions (``WarmStarts``). On 10⁴ pendulum transitions BiCGSTAB then needs 4.0
-iterations per system (6.5 with the COLAMD-ordered ILU and the last solution as the
-start); at 10⁵, 6.1. q's and μ's solves run on two threads (``threads``).
+COLAMD order and 205 s for an ILU of the full Λ. It is rebuilt from the current P̂ after
+every 10 updates, so it never goes stale, on a thread of its own beside the fit (its build,
+0.1 s at 10⁴ rows, used to sit inside one update). Each solve starts from a quadratic
+extrapolation of the last three solutions (``WarmStarts``). On 10⁴ pendulum transitions
+(k = 91, m = 15) BiCGSTAB then needs about 4 iterations for q and 2.5 for μ (m = 8: 6.1
+and 3.8; ``benchmarks/results/skeleton.md``). q's and μ's solves run on two threads
+(``threads``).
 """
 
 from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -47,7 +51,7 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from nopg_cli.errors import NopgError
-from nopg_cli.nopg.threads import worker
+from nopg_cli.nopg.threads import builder, worker
 
 SOLVERS = ("auto", "direct", "krylov")
 DIRECT_MAX_N = 2_000
@@ -76,9 +80,11 @@ def skeleton(P: sp.csr_matrix, m: int) -> sp.csr_matrix:
     k = int(P.indptr[1] - P.indptr[0]) if n else 0
     if k <= m or P.nnz != n * k:
         return P
-    vals, cols = P.data.reshape(n, k), P.indices.reshape(n, k)
+    vals = P.data.reshape(n, k)
     pos = np.argpartition(vals, k - m, axis=1)[:, k - m :]
-    v, c = np.take_along_axis(vals, pos, 1), np.take_along_axis(cols, pos, 1)
+    # Flat indices into P's arrays: 4× faster than take_along_axis at 10⁴ × 91.
+    flat = (pos + (np.arange(n, dtype=np.intp) * k)[:, None]).ravel()
+    v, c = P.data[flat].reshape(n, m), P.indices[flat].reshape(n, m)
     total = v.sum(axis=1, keepdims=True)
     v = np.divide(v, total, out=np.zeros_like(v), where=total > 0)
     return sp.csr_matrix((v.ravel(), c.ravel(), np.arange(0, n * m + 1, m)), shape=(n, n))
@@ -86,54 +92,113 @@ def skeleton(P: sp.csr_matrix, m: int) -> sp.csr_matrix:
 
 class PermutedILU:
     """M⁻¹ ≈ Λ⁻¹ from an incomplete LU of Λ's rows and columns reordered by ``perm``:
-    Λ[perm][:, perm] ≈ LU, so Λ⁻¹v ≈ (LU)⁻¹(v[perm]) put back in place (and likewise Λ⁻ᵀ)."""
+    Λ[perm][:, perm] ≈ LU, so Λ⁻¹v ≈ (LU)⁻¹(v[perm]) put back in place (and likewise Λ⁻ᵀ).
+    m: the size of the skeleton it was built from."""
 
-    def __init__(self, ilu: spla.SuperLU, perm: np.ndarray) -> None:
-        self.ilu, self.perm, self.inverse = ilu, perm, np.argsort(perm)
+    def __init__(self, ilu: spla.SuperLU, perm: np.ndarray, m: int = 0) -> None:
+        self.ilu, self.perm, self.inverse, self.m = ilu, perm, np.argsort(perm), m
 
     def solve(self, v: np.ndarray, trans: str = "N") -> np.ndarray:
         return self.ilu.solve(v[self.perm], trans)[self.inverse]
 
 
-class SkeletonILU:
-    """An incomplete LU of the skeleton Λₘ = I − γPₘ (module docstring), kept across the
-    policy updates of one fit and rebuilt every ``refresh`` updates, or at the next update
-    when a solve needed more than ``slow`` iterations."""
+SKELETON_MIN, SKELETON_MAX = 8, 16
 
-    def __init__(self, m: int = 8, refresh: int = 10, slow: int = 15) -> None:
-        self.m, self.refresh, self.slow = m, refresh, slow
+
+def skeleton_size(k: int) -> int:
+    """m, the entries a row of the skeleton keeps, for a P̂ with k entries a row: k/6 within
+    [8, 16].
+
+    A larger skeleton is closer to P̂, so BiCGSTAB needs fewer iterations, but its ILU
+    costs more to build and to apply. Measured on 30 updates of real fits, each system
+    solved from the fit's own warm start (``benchmarks/results/skeleton.md``): at k ≈ 100
+    (10⁴ pendulum transitions, 10 mountaincar demos) m = 16 cut q's and μ's iterations
+    from 6.1 / 4.1 to 4.3 / 2.5 and from 6.9 / 11.9 to 4.3 / 7.7, the solve's critical path
+    by 14 % and 19 %; m = 24–48 saved no more than their longer builds cost. At k ≈ 25 (two
+    mountaincar demos, 10³ pendulum samples) m barely changes the iterations and a larger
+    skeleton only costs its build, so 8 stays.
+    """
+    return min(SKELETON_MAX, max(SKELETON_MIN, k // 6))
+
+
+def skeleton_ilu(P: sp.csr_matrix, gamma: float, m: int | None = None) -> PermutedILU:
+    """An incomplete LU of the skeleton Λₘ = I − γPₘ (module docstring); m: the skeleton's
+    entries a row (None: ``skeleton_size`` of P's)."""
+    n = P.shape[0]
+    k = int(P.indptr[1] - P.indptr[0]) if n else 0
+    m = skeleton_size(k) if m is None else m
+    eye = sp.identity(n, format="csr", dtype=P.dtype)
+    lam = (eye - P.dtype.type(gamma) * skeleton(P, m)).tocsr()
+    # Samples come in trajectory order; reverse Cuthill–McKee on Λₘ's symmetrised pattern
+    # puts neighbours in state space next to each other, so the factors stay banded. With
+    # it, SuperLU's own column ordering is not needed (10⁵ rows: 0.7 s against 1.4 s with
+    # COLAMD, and fewer iterations).
+    perm = reverse_cuthill_mckee((lam + lam.T).tocsr(), symmetric_mode=True)
+    perm = np.asarray(perm, dtype=np.intp)
+    # Λ is strictly diagonally dominant by rows (1 − γPᵢᵢ > γ Σⱼ≠ᵢ Pᵢⱼ as γ < 1), so
+    # elimination needs no pivoting; skipping it builds ~20 % faster.
+    ilu = spla.spilu(
+        lam[perm][:, perm].tocsc(),
+        drop_tol=1e-2,
+        fill_factor=5,
+        diag_pivot_thresh=0.0,
+        permc_spec="NATURAL",
+    )
+    return PermutedILU(ilu, perm, m)
+
+
+class SkeletonILU:
+    """The preconditioner of one fit's updates: a ``skeleton_ilu``, rebuilt from the current
+    P̂ once it has served ``refresh`` updates (or after a solve needed more than ``slow``
+    iterations), so it never goes stale.
+
+    The first one is built at once; each later one is built on the ``threads.builder``
+    thread beside the fit and serves from ``lag`` updates after the update whose P̂ it was
+    built from. A build costs ~2 updates' worth (10⁴ rows, m = 16: ~0.1 s against ~45 ms
+    an update) and, made inside an update, sat on its critical path; beside the fit it fills
+    the core that the torch work and q's solve leave idle (``benchmarks/results/skeleton.md``).
+    Which ILU serves which update depends only on the update count, never on the threads'
+    timing, so a seeded fit stays reproducible.
+    """
+
+    def __init__(
+        self, m: int | None = None, refresh: int = 10, slow: int = 15, lag: int = 2
+    ) -> None:
+        if lag < 1:
+            raise ValueError("lag must be ≥ 1: a build is used from a later update")
+        self.m, self.refresh, self.slow, self.lag = m, refresh, slow, lag
         self.ilu: PermutedILU | None = None
-        self.age = 0
+        self.age = 0  # updates the current ILU has served
+        self.updates = 0  # updates served so far, by any ILU
+        self.pending: tuple[int, Future[PermutedILU]] | None = None  # (first update, build)
+
+    @property
+    def size(self) -> int:
+        """The m of the current ILU (0 before the first)."""
+        return 0 if self.ilu is None else self.ilu.m
 
     def get(self, P: sp.csr_matrix, gamma: float) -> PermutedILU:
-        """The preconditioner for Λ = I − γP; built from this P when a rebuild is due."""
-        if self.ilu is None or self.age >= self.refresh:
-            n = P.shape[0]
-            eye = sp.identity(n, format="csr", dtype=P.dtype)
-            lam = (eye - P.dtype.type(gamma) * skeleton(P, self.m)).tocsr()
-            # Samples come in trajectory order; reverse Cuthill–McKee on Λₘ's symmetrised
-            # pattern puts neighbours in state space next to each other, so the factors stay
-            # banded. With it, SuperLU's own column ordering is not needed (10⁵ rows: 0.7 s
-            # against 1.4 s with COLAMD, and fewer iterations).
-            perm = reverse_cuthill_mckee((lam + lam.T).tocsr(), symmetric_mode=True)
-            perm = np.asarray(perm, dtype=np.intp)
-            # Λ is strictly diagonally dominant by rows (1 − γPᵢᵢ > γ Σⱼ≠ᵢ Pᵢⱼ as γ < 1),
-            # so elimination needs no pivoting; skipping it builds ~20 % faster.
-            ilu = spla.spilu(
-                lam[perm][:, perm].tocsc(),
-                drop_tol=1e-2,
-                fill_factor=5,
-                diag_pivot_thresh=0.0,
-                permc_spec="NATURAL",
-            )
-            self.ilu = PermutedILU(ilu, perm)
-            self.age = 0
+        """The preconditioner for this update's Λ = I − γP: built from P if there is none
+        yet, else the current one or the pending build that is due now (waited for)."""
+        if self.ilu is None:
+            self.ilu, self.age = skeleton_ilu(P, gamma, self.m), 0
+        elif self.pending is not None and self.pending[0] <= self.updates:
+            self.ilu, self.age = self.pending[1].result(), 0
+            self.pending = None
+        self.updates += 1
         self.age += 1
         return self.ilu
 
+    def prefetch(self, P: sp.csr_matrix, gamma: float) -> None:
+        """Start the next build from this update's P when one is due (call after ``get``,
+        once this update's own solves are under way)."""
+        if self.pending is None and self.age >= self.refresh:
+            due = self.updates - 1 + self.lag
+            self.pending = (due, builder().submit(skeleton_ilu, P, gamma, self.m))
+
     def report(self, iterations: int) -> None:
         if iterations > self.slow:
-            self.age = self.refresh  # stale: rebuild on the next update
+            self.age = max(self.age, self.refresh)  # stale: the next update starts a build
 
 
 class WarmStarts:
@@ -365,6 +430,8 @@ def solve_iterative(
     # the GIL, so μ's solve runs on a second thread while q's runs here (the torch work is
     # idle meanwhile). Each solve is sequential in itself: the result is the same either way.
     mu_job = worker().submit(_iterative, lam_t, eps0.astype(dt), mu0, rtol, explicit(PT), M_t)
+    if precond is not None:
+        precond.prefetch(P, gamma)
     q, it_q = _iterative(lam, r.astype(dt), q0, rtol, explicit(P), M)
     mu, it_mu = mu_job.result()
     if precond is not None:
