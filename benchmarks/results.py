@@ -54,6 +54,7 @@ SECTIONS = (
     ("guided_stalls", "23. Guided recording from the stall-prone case (the trust cells that fail)"),
     ("guided_failure_starts", "24. Guided recording, a variant: starts where a rollout failed"),
     ("skeleton", "25. Krylov preconditioner: the skeleton's size m"),
+    ("trust_pendulum_10k", "26. Trust, pendulum 10⁴ random samples on 10 seeds (the default)"),
 )
 
 

@@ -9,8 +9,8 @@ start the fit's solver would have used. Every m then solves the *same* systems f
 after the other (``REPEATS`` times, interleaved across m; the median is shown). Reported per
 m: the ILU's entries nnz(L + U), BiCGSTAB's iterations for q and μ, the build's cost per
 update, each solve's ms, and the critical path of a fit's update: the slower of the two
-solves (they run on two threads), plus the build where it is made inside the update (as fits did until the build moved
-to its own thread beside the fit, ``solve.SkeletonILU``).
+solves (they run on two threads), plus the build where it is made inside the update (as
+fits did until the build moved to its own thread beside the fit, ``solve.SkeletonILU``).
 
     python -m benchmarks.skeleton [--quick] [--out benchmarks/results/skeleton.md]
 """
