@@ -112,11 +112,11 @@ def skeleton_size(k: int) -> int:
     A larger skeleton is closer to P̂, so BiCGSTAB needs fewer iterations, but its ILU
     costs more to build and to apply. Measured on 30 updates of real fits, each system
     solved from the fit's own warm start (``benchmarks/results/skeleton.md``): at k ≈ 100
-    (10⁴ pendulum transitions, 10 mountaincar demos) m = 16 cut q's and μ's iterations
-    from 6.1 / 4.1 to 4.3 / 2.5 and from 6.9 / 11.9 to 4.3 / 7.7, the solve's critical path
-    by 14 % and 19 %; m = 24–48 saved no more than their longer builds cost. At k ≈ 25 (two
-    mountaincar demos, 10³ pendulum samples) m barely changes the iterations and a larger
-    skeleton only costs its build, so 8 stays.
+    (10⁴ pendulum transitions, 10 mountaincar demos) m = 15–16 cuts q's and μ's iterations
+    by about a third (6.4 / 4.2 → 4.4 / 2.7 and 7.1 / 12.7 → 4.4 / 7.7) and the slower
+    solve by 24–27 %; m = 24–32 gains little more and takes 1.5× as long to build. At
+    k ≈ 25 (two mountaincar demos, 10³ pendulum samples) m barely changes the iterations
+    and a larger skeleton only costs its build, so 8 stays.
     """
     return min(SKELETON_MAX, max(SKELETON_MIN, k // 6))
 
@@ -155,8 +155,10 @@ class SkeletonILU:
     The first one is built at once; each later one is built on the ``threads.builder``
     thread beside the fit and serves from ``lag`` updates after the update whose P̂ it was
     built from. A build costs ~2 updates' worth (10⁴ rows, m = 16: ~0.1 s against ~45 ms
-    an update) and, made inside an update, sat on its critical path; beside the fit it fills
-    the core that the torch work and q's solve leave idle (``benchmarks/results/skeleton.md``).
+    an update) and, made inside an update, sat on its critical path; beside the fit it runs
+    on the core that μ's solve and the torch work leave idle part of the time, and slows the
+    torch work the rest (``benchmarks/notes/skeleton.md``: the solve 15–30 % faster at
+    k ≈ 100, a whole update by less).
     Which ILU serves which update depends only on the update count, never on the threads'
     timing, so a seeded fit stays reproducible.
     """
