@@ -77,9 +77,32 @@ class OneLineGroup(click.Group):
             where = f"nopg {ctx.invoked_subcommand}" if ctx.invoked_subcommand else "nopg"
             raise UserError(f"{e.format_message()} (see {where} --help)") from None
         except KeyboardInterrupt:
-            # What a command had finished is on disk (atomic writes); the rest was not written.
-            click.echo("interrupted: outputs not finished were not written", err=True)
-            ctx.exit(130)
+            self._interrupted(ctx)
+        except Exception as e:
+            # Python wraps an interrupt that lands in some places — a class body's
+            # __set_name__, e.g. amid a lazy `from scipy import stats` in `nopg eval` — in
+            # another exception (RuntimeError "Error calling __set_name__"): still Ctrl+C.
+            if not _interrupt_caused(e):
+                raise
+            self._interrupted(ctx)
+
+    @staticmethod
+    def _interrupted(ctx: click.Context) -> None:
+        # What a command had finished is on disk (atomic writes); the rest was not written.
+        click.echo("interrupted: outputs not finished were not written", err=True)
+        ctx.exit(130)
+
+
+def _interrupt_caused(e: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is among ``e``'s causes or contexts."""
+    seen: set[int] = set()
+    cur: BaseException | None = e
+    while cur is not None and id(cur) not in seen:
+        if isinstance(cur, KeyboardInterrupt):
+            return True
+        seen.add(id(cur))
+        cur = cur.__cause__ or cur.__context__
+    return False
 
 
 @click.group(cls=OneLineGroup, context_settings={"help_option_names": ["-h", "--help"]})

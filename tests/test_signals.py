@@ -226,6 +226,40 @@ def test_an_exit_after_a_handled_interrupt_keeps_its_status_and_output(tmp_path)
     assert r.returncode == 2 and "no such option" in r.stderr.lower(), r.stderr
 
 
+def test_an_interrupt_that_python_wraps_still_stops_cleanly():
+    """A signal that lands in a class body's ``__set_name__`` (a lazy scipy import in ``nopg
+    eval`` hit it under SIGTERM) reaches the command as RuntimeError("Error calling
+    __set_name__ …") on Python 3.11, caused by the KeyboardInterrupt: still an interrupt,
+    exit 130 and one line. Other errors still propagate."""
+    import click
+    from click.testing import CliRunner
+
+    from nopg_cli.cli import OneLineGroup
+
+    class Interrupted:
+        def __set_name__(self, owner, name):
+            raise KeyboardInterrupt  # what cli._interrupt raises on SIGINT / SIGTERM
+
+    @click.group(cls=OneLineGroup)
+    def group() -> None:
+        pass
+
+    @group.command()
+    def lands_in_a_class_body() -> None:
+        class Owner:  # noqa: F841
+            field = Interrupted()
+
+    @group.command()
+    def fails() -> None:
+        raise RuntimeError("a real bug")
+
+    r = CliRunner().invoke(group, ["lands-in-a-class-body"])
+    assert r.exit_code == 130, (r.exit_code, r.output, r.exception)
+    assert "interrupted" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(group, ["fails"])
+    assert isinstance(r.exception, RuntimeError) and r.exit_code == 1
+
+
 @pytest.mark.parametrize("sig", SIGNALS, ids=lambda s: signal.Signals(s).name)
 def test_guided_record(tmp_path, nopg_process, policy, sig):
     """record --guide: the guide's rollouts first, then the same atomic saves. (It found
