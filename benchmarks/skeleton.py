@@ -87,23 +87,17 @@ def systems(task_name: str, source: str, how: dict[str, Any], overrides: dict[st
 
 def solve_all(log: list[tuple], m: int) -> dict[str, float]:
     """Every system of ``log`` with an m-entry skeleton: means per system."""
-    import scipy.sparse.linalg as spla
-
-    from nopg_cli.nopg.solve import ITERATIVE_RTOL, _iterative, skeleton_ilu
+    from nopg_cli.nopg.solve import ITERATIVE_RTOL, _iterative, bellman_operators, skeleton_ilu
 
     build = t_q = t_mu = 0.0
     its_q, its_mu = [], []
     for i, (P, gamma, r, eps0, start) in enumerate(log):
-        n, dt = P.shape[0], P.dtype
-        g, PT = dt.type(gamma), P.T
+        dt = P.dtype
         if i % REFRESH == 0:  # timed on its own; in a fit it is built beside the updates
             t = time.perf_counter()
             ilu = skeleton_ilu(P, gamma, m)
             build += time.perf_counter() - t
-        lam = spla.LinearOperator((n, n), matvec=lambda x, P=P, g=g: x - g * (P @ x), dtype=dt)
-        lam_t = spla.LinearOperator((n, n), matvec=lambda x, PT=PT, g=g: x - g * (PT @ x), dtype=dt)
-        M = spla.LinearOperator((n, n), matvec=ilu.solve, dtype=dt)
-        M_t = spla.LinearOperator((n, n), matvec=lambda x, ilu=ilu: ilu.solve(x, "T"), dtype=dt)
+        lam, lam_t, M, M_t = bellman_operators(P, gamma, ilu)
         x0 = (None, None) if start is None else start
         t = time.perf_counter()
         _, it = _iterative(lam, r.astype(dt), x0[0], ITERATIVE_RTOL, None, M)

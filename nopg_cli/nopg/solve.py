@@ -394,6 +394,21 @@ def _relative(lhs: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(lhs - b) / (np.linalg.norm(b) or 1.0))
 
 
+def bellman_operators(P: sp.csr_matrix, gamma: float, ilu: PermutedILU | None = None):
+    """(Λ, Λᵀ, M, Mᵀ) as scipy LinearOperators in P's dtype: x ↦ x − γP̂x and its
+    transpose, and the preconditioner ``ilu``'s solves (None, None without one)."""
+    n, dt = P.shape[0], P.dtype
+    g = dt.type(gamma)
+    PT = P.T  # a CSC view: no copy, and its products are as fast as CSR's
+    lam = spla.LinearOperator((n, n), matvec=lambda x: x - g * (P @ x), dtype=dt)
+    lam_t = spla.LinearOperator((n, n), matvec=lambda x: x - g * (PT @ x), dtype=dt)
+    if ilu is None:
+        return lam, lam_t, None, None
+    M = spla.LinearOperator((n, n), matvec=ilu.solve, dtype=dt)
+    M_t = spla.LinearOperator((n, n), matvec=lambda x: ilu.solve(x, "T"), dtype=dt)
+    return lam, lam_t, M, M_t
+
+
 def solve_iterative(
     P: sp.csr_matrix,
     gamma: float,
@@ -415,14 +430,9 @@ def solve_iterative(
     n = P.shape[0]
     dt = P.dtype
     g = dt.type(gamma)
-    PT = P.T  # a CSC view: no copy, and its products are as fast as CSR's
-    lam = spla.LinearOperator((n, n), matvec=lambda x: x - g * (P @ x), dtype=dt)
-    lam_t = spla.LinearOperator((n, n), matvec=lambda x: x - g * (PT @ x), dtype=dt)
-    M = M_t = None
-    if precond is not None:
-        ilu = precond.get(P, gamma)
-        M = spla.LinearOperator((n, n), matvec=ilu.solve, dtype=dt)
-        M_t = spla.LinearOperator((n, n), matvec=lambda x: ilu.solve(x, "T"), dtype=dt)
+    PT = P.T
+    ilu = None if precond is None else precond.get(P, gamma)
+    lam, lam_t, M, M_t = bellman_operators(P, gamma, ilu)
     q0, mu0 = (None, None) if x0 is None else x0
 
     def explicit(A: sp.spmatrix):
