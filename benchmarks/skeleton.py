@@ -9,8 +9,9 @@ start the fit's solver would have used. Every m then solves the *same* systems f
 after the other (``REPEATS`` times, interleaved across m; the median is shown). Reported per
 m: the ILU's entries nnz(L + U), BiCGSTAB's iterations for q and μ, the build's cost per
 update, each solve's ms, and the critical path of a fit's update: the slower of the two
-solves (they run on two threads), plus the build where it is made inside the update (as
-fits did until the build moved to its own thread beside the fit, ``solve.SkeletonILU``).
+solves (they run on two threads), plus the build's share, as fits make it inside the
+update (``solve.SkeletonILU``); "build beside" is the path without it, as with a build on a
+thread of its own (tried at acd9a09, removed: ``notes/skeleton.md``).
 
     python -m benchmarks.skeleton [--quick] [--out benchmarks/results/skeleton.md]
 """
@@ -93,7 +94,7 @@ def solve_all(log: list[tuple], m: int) -> dict[str, float]:
     its_q, its_mu = [], []
     for i, (P, gamma, r, eps0, start) in enumerate(log):
         dt = P.dtype
-        if i % REFRESH == 0:  # timed on its own; in a fit it is built beside the updates
+        if i % REFRESH == 0:  # timed on its own, every REFRESH updates as in a fit
             t = time.perf_counter()
             ilu = skeleton_ilu(P, gamma, m)
             build += time.perf_counter() - t

@@ -404,66 +404,24 @@ def _local_averaging(rng, n: int, k: int, shift: float = 0.0) -> sp.csr_matrix:
     return transition_matrix(vals, cols, n)
 
 
-def test_preconditioner_is_rebuilt_beside_the_fit_on_a_fixed_schedule():
-    """The first ILU is built at once; the next one from the P of the update where the
-    current one has served ``refresh`` updates, and it serves from ``lag`` updates later."""
+def test_preconditioner_is_rebuilt_from_the_current_p_on_a_fixed_schedule():
+    """Built at the first update, rebuilt from that update's P after ``refresh`` updates,
+    and at the next update after a slow solve."""
     from nopg_cli.nopg.solve import SkeletonILU, skeleton_ilu
 
     rng = np.random.default_rng(3)
-    Ps = [_local_averaging(np.random.default_rng(4), 120, 20, 0.3 * t) for t in range(9)]
-    pre = SkeletonILU(refresh=3, lag=2)
-    served = []
-    for P in Ps:
-        served.append(pre.get(P, 0.9))
-        pre.prefetch(P, 0.9)
+    Ps = [_local_averaging(np.random.default_rng(4), 120, 20, 0.3 * t) for t in range(8)]
+    pre = SkeletonILU(refresh=3)
+    served = [pre.get(P, 0.9) for P in Ps]
     firsts = [i for i, ilu in enumerate(served) if i == 0 or ilu is not served[i - 1]]
-    # Serves 0–3 (built at 0; its third update, 2, starts the next build, due at 2 + 2),
-    # then 4–7 (the build starts at 6, due at 8).
-    assert firsts == [0, 4, 8]
+    assert firsts == [0, 3, 6]
     v = rng.normal(size=120)
-    for first, source in ((4, 2), (8, 6)):
-        np.testing.assert_array_equal(
-            served[first].solve(v), skeleton_ilu(Ps[source], 0.9).solve(v)
-        )
-    slow = SkeletonILU(refresh=100, lag=1)
-    slow.get(Ps[0], 0.9)
-    slow.report(iterations=slow.slow + 1)  # a slow solve: the next update starts a build
-    first = slow.get(Ps[1], 0.9)
-    slow.prefetch(Ps[1], 0.9)
-    assert slow.get(Ps[2], 0.9) is not first
-    with pytest.raises(ValueError, match="lag"):
-        SkeletonILU(lag=0)
-
-
-def test_krylov_solves_do_not_depend_on_the_builders_timing(monkeypatch):
-    """A fit's solves are the same whether the background build is fast or slow."""
-    import time
-
-    from nopg_cli.nopg import solve
-
-    rng = np.random.default_rng(5)
-    Ps = [_local_averaging(np.random.default_rng(6), 300, 30, 0.1 * t) for t in range(25)]
-    r, e0 = rng.normal(size=300), rng.uniform(size=300)
-
-    def run() -> list[np.ndarray]:
-        krylov = solve.KrylovSolver()
-        out = []
-        for P in Ps:
-            sol = krylov.solve(P, 0.97, r, e0)
-            krylov.accept(sol.q, sol.mu)
-            out += [sol.q, sol.mu]
-        return out
-
-    fast = run()
-    build = solve.skeleton_ilu
-
-    def late(*args, **kwargs):
-        time.sleep(0.05)  # longer than the updates it overlaps
-        return build(*args, **kwargs)
-
-    monkeypatch.setattr(solve, "skeleton_ilu", late)
-    for a, b in zip(fast, run(), strict=True):
-        np.testing.assert_array_equal(a, b)
+    for first in firsts:
+        np.testing.assert_array_equal(served[first].solve(v), skeleton_ilu(Ps[first], 0.9).solve(v))
+    slow = SkeletonILU(refresh=100)
+    first = slow.get(Ps[0], 0.9)
+    slow.report(iterations=slow.slow + 1)  # a slow solve: rebuilt at the next update
+    assert slow.get(Ps[1], 0.9) is not first
 
 
 def test_warm_starts_extrapolate_smooth_paths():

@@ -28,9 +28,8 @@ ill-conditioned (eigenvalues near 1 − γ); what it misses is rough, which Λ d
 Its rows and columns are first put in reverse Cuthill–McKee order (neighbours in state
 space next to each other), which keeps the factors banded: at 10⁵ rows × 124 entries the
 ILU (drop tolerance 1e-2) builds in 0.7 s, against 1.4 s for the skeleton in SuperLU's own
-COLAMD order and 205 s for an ILU of the full Λ. It is rebuilt from the current P̂ after
-every 10 updates, so it never goes stale, on a thread of its own beside the fit (its build,
-0.1 s at 10⁴ rows, used to sit inside one update). Each solve starts from a quadratic
+COLAMD order and 205 s for an ILU of the full Λ. It is rebuilt from the current P̂ every 10
+updates, so it never goes stale. Each solve starts from a quadratic
 extrapolation of the last three solutions (``WarmStarts``). On 10⁴ pendulum transitions
 (k = 91, m = 15) BiCGSTAB then needs about 4 iterations for q and 2.5 for μ (m = 8: 6.1
 and 3.8; ``benchmarks/results/skeleton.md``). q's and μ's solves run on two threads
@@ -41,7 +40,6 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -51,7 +49,7 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from nopg_cli.errors import NopgError
-from nopg_cli.nopg.threads import builder, worker
+from nopg_cli.nopg.threads import worker
 
 SOLVERS = ("auto", "direct", "krylov")
 DIRECT_MAX_N = 2_000
@@ -113,8 +111,9 @@ def skeleton_size(k: int) -> int:
     costs more to build and to apply. Measured on 30 updates of real fits, each system
     solved from the fit's own warm start (``benchmarks/results/skeleton.md``): at k ≈ 100
     (10⁴ pendulum transitions, 10 mountaincar demos) m = 15–16 cuts q's and μ's iterations
-    by about a third (6.4 / 4.2 → 4.4 / 2.7 and 7.1 / 12.7 → 4.4 / 7.7) and the slower
-    solve by 24–27 %; m = 24–32 gains little more and takes 1.5× as long to build. At
+    by about a third (6.4 / 4.2 → 4.4 / 2.7 and 7.1 / 12.7 → 4.4 / 7.7) and the solve's
+    path, its share of the builds included, by 11 % and 21 % (10⁵ rows, m = 16: 16 %);
+    m = 24–32 gains no more, as it takes 1.5× as long to build. At
     k ≈ 25 (two mountaincar demos, 10³ pendulum samples) m barely changes the iterations
     and a larger skeleton only costs its build, so 8 stays.
     """
@@ -148,31 +147,21 @@ def skeleton_ilu(P: sp.csr_matrix, gamma: float, m: int | None = None) -> Permut
 
 
 class SkeletonILU:
-    """The preconditioner of one fit's updates: a ``skeleton_ilu``, rebuilt from the current
-    P̂ once it has served ``refresh`` updates (or after a solve needed more than ``slow``
-    iterations), so it never goes stale.
+    """The preconditioner of one fit's updates: a ``skeleton_ilu``, kept across its policy
+    updates and rebuilt from the current P̂ every ``refresh`` updates, or at the next update
+    when a solve needed more than ``slow`` iterations. m: the skeleton's entries a row
+    (None: ``skeleton_size`` of P̂'s at each build).
 
-    The first one is built at once; each later one is built on the ``threads.builder``
-    thread beside the fit and serves from ``lag`` updates after the update whose P̂ it was
-    built from. A build costs ~2 updates' worth (10⁴ rows, m = 16: ~0.1 s against ~45 ms
-    an update) and, made inside an update, sat on its critical path; beside the fit it runs
-    on the core that μ's solve and the torch work leave idle part of the time, and slows the
-    torch work the rest (``benchmarks/notes/skeleton.md``: the solve 15–30 % faster at
-    k ≈ 100, a whole update by less).
-    Which ILU serves which update depends only on the update count, never on the threads'
-    timing, so a seeded fit stays reproducible.
+    The build runs inside the update that needs it. A background build on its own thread
+    made the solve itself faster but a whole update not measurably so (the build's CPU time
+    competed with the torch work, ``benchmarks/notes/skeleton.md``), and one CI run of the
+    SIGTERM tests hung with it in place: not worth a second thread.
     """
 
-    def __init__(
-        self, m: int | None = None, refresh: int = 10, slow: int = 15, lag: int = 2
-    ) -> None:
-        if lag < 1:
-            raise ValueError("lag must be ≥ 1: a build is used from a later update")
-        self.m, self.refresh, self.slow, self.lag = m, refresh, slow, lag
+    def __init__(self, m: int | None = None, refresh: int = 10, slow: int = 15) -> None:
+        self.m, self.refresh, self.slow = m, refresh, slow
         self.ilu: PermutedILU | None = None
         self.age = 0  # updates the current ILU has served
-        self.updates = 0  # updates served so far, by any ILU
-        self.pending: tuple[int, Future[PermutedILU]] | None = None  # (first update, build)
 
     @property
     def size(self) -> int:
@@ -180,27 +169,15 @@ class SkeletonILU:
         return 0 if self.ilu is None else self.ilu.m
 
     def get(self, P: sp.csr_matrix, gamma: float) -> PermutedILU:
-        """The preconditioner for this update's Λ = I − γP: built from P if there is none
-        yet, else the current one or the pending build that is due now (waited for)."""
-        if self.ilu is None:
+        """The preconditioner for Λ = I − γP; built from this P when a rebuild is due."""
+        if self.ilu is None or self.age >= self.refresh:
             self.ilu, self.age = skeleton_ilu(P, gamma, self.m), 0
-        elif self.pending is not None and self.pending[0] <= self.updates:
-            self.ilu, self.age = self.pending[1].result(), 0
-            self.pending = None
-        self.updates += 1
         self.age += 1
         return self.ilu
 
-    def prefetch(self, P: sp.csr_matrix, gamma: float) -> None:
-        """Start the next build from this update's P when one is due (call after ``get``,
-        once this update's own solves are under way)."""
-        if self.pending is None and self.age >= self.refresh:
-            due = self.updates - 1 + self.lag
-            self.pending = (due, builder().submit(skeleton_ilu, P, gamma, self.m))
-
     def report(self, iterations: int) -> None:
         if iterations > self.slow:
-            self.age = max(self.age, self.refresh)  # stale: the next update starts a build
+            self.age = self.refresh  # stale: rebuild on the next update
 
 
 class WarmStarts:
@@ -442,8 +419,6 @@ def solve_iterative(
     # the GIL, so μ's solve runs on a second thread while q's runs here (the torch work is
     # idle meanwhile). Each solve is sequential in itself: the result is the same either way.
     mu_job = worker().submit(_iterative, lam_t, eps0.astype(dt), mu0, rtol, explicit(PT), M_t)
-    if precond is not None:
-        precond.prefetch(P, gamma)
     q, it_q = _iterative(lam, r.astype(dt), q0, rtol, explicit(P), M)
     mu, it_mu = mu_job.result()
     if precond is not None:

@@ -13,29 +13,19 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-_POOLS: dict[str, tuple[int, ThreadPoolExecutor]] = {}  # name: (the process that made it, it)
-
-
-def _pool(name: str) -> ThreadPoolExecutor:
-    """One single-thread executor per name, made on first use in each process. A process
-    forked after a fit (a benchmark's pool, a test runner) inherits the executor but not
-    its thread, so a job it submitted would wait forever: the child makes its own."""
-    pid, pool = _POOLS.get(name, (0, None))
-    if pool is None or pid != os.getpid():
-        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
-        _POOLS[name] = (os.getpid(), pool)
-    return pool
+_POOL: ThreadPoolExecutor | None = None
+_PID = 0  # the process that made _POOL
 
 
 def worker() -> ThreadPoolExecutor:
-    """The shared worker for short jobs inside one update (μ's solve, half a selection)."""
-    return _pool("nopg")
-
-
-def builder() -> ThreadPoolExecutor:
-    """A second thread for a job that spans updates (the preconditioner's rebuild), so that
-    it never queues in front of the worker's short jobs."""
-    return _pool("nopg-build")
+    """The shared worker, made on first use in each process. A process forked after a fit
+    (a benchmark's pool, a test runner) inherits the executor but not its thread, so a job
+    it submitted would wait forever: the child makes its own."""
+    global _POOL, _PID
+    if _POOL is None or _PID != os.getpid():
+        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nopg")
+        _PID = os.getpid()
+    return _POOL
 
 
 def by_halves(fn: Callable[[np.ndarray], np.ndarray], rows: np.ndarray) -> np.ndarray:
