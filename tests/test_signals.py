@@ -33,7 +33,9 @@ STARTED = 0.5
 
 
 def start(nopg_process, *args) -> subprocess.Popen:
-    argv, env = nopg_process(*args)
+    # faulthandler: a child that outlives ``stop``'s guard is sent SIGABRT and prints every
+    # thread's Python stack, so a hang says where it is (it changes nothing else).
+    argv, env = nopg_process(*args, PYTHONFAULTHANDLER="1")
     return subprocess.Popen(
         argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO
     )
@@ -48,11 +50,18 @@ def wait_for(proc: subprocess.Popen, check, what: str, timeout: float = 180.0) -
         time.sleep(0.01)
 
 
-def stop(proc: subprocess.Popen, sig: int, delay: float) -> tuple[str, str]:
+def stop(proc: subprocess.Popen, sig: int, delay: float, guard: float = 300.0) -> tuple[str, str]:
     time.sleep(delay)
     if proc.poll() is None:
         proc.send_signal(sig)
-    out, err = proc.communicate(timeout=300)
+    try:
+        out, err = proc.communicate(timeout=guard)
+    except subprocess.TimeoutExpired:
+        # Killed, not left running: a hung fit would load both cores for the rest of the run
+        # (a CI run's next timeout came from one such process).
+        proc.send_signal(signal.SIGABRT)
+        _, err = proc.communicate(timeout=60)
+        pytest.fail(f"running {guard:.0f} s after {signal.Signals(sig).name}; its stacks:\n{err}")
     assert "Traceback" not in err, err
     return out, err
 
