@@ -46,7 +46,9 @@ def wait_for(proc: subprocess.Popen, check, what: str, timeout: float = 180.0) -
     deadline = time.monotonic() + timeout
     while not check():
         assert proc.poll() is None, f"exited before {what}: {proc.communicate()}"
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        if time.monotonic() >= deadline:
+            proc.kill()  # not left running to load the machine for the tests after it
+            pytest.fail(f"timed out waiting for {what}")
         time.sleep(0.01)
 
 
