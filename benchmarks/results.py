@@ -29,7 +29,7 @@ SECTIONS = (
     ("mountaincar", "5. MountainCar, suboptimal demonstrations (Fig. 11, 13)"),
     ("speed", "6. Speed and scale (NOPG-D)"),
     ("speed_s", "7. Speed and scale (NOPG-S)"),
-    ("trust", "8. Trust: working controllers and honest warnings (the default and Eq. 34)"),
+    ("trust", "8. Trust: working controllers and honest warnings (default, Eq. 34, rival)"),
     (
         "trust_candidate_a",
         "9. Trust, a dropped candidate: cloned start, CV's support kernel, "
