@@ -387,12 +387,8 @@ def test_skeleton_size_grows_with_the_rows_within_its_bounds():
     cols = np.stack([rng.choice(n, size=k, replace=False) for _ in range(n)]).astype(np.int32)
     vals = rng.uniform(size=(n, k))
     vals /= vals.sum(axis=1, keepdims=True)
-    pre = SkeletonILU()
-    pre.get(transition_matrix(vals, cols, n), 0.9)
-    assert pre.size == 10
-    fixed = SkeletonILU(m=8)
-    fixed.get(transition_matrix(vals, cols, n), 0.9)
-    assert fixed.size == 8
+    assert SkeletonILU().get(transition_matrix(vals, cols, n), 0.9).m == 10
+    assert SkeletonILU(m=8).get(transition_matrix(vals, cols, n), 0.9).m == 8
 
 
 def _local_averaging(rng, n: int, k: int, shift: float = 0.0) -> sp.csr_matrix:

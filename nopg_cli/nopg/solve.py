@@ -163,11 +163,6 @@ class SkeletonILU:
         self.ilu: PermutedILU | None = None
         self.age = 0  # updates the current ILU has served
 
-    @property
-    def size(self) -> int:
-        """The m of the current ILU (0 before the first)."""
-        return 0 if self.ilu is None else self.ilu.m
-
     def get(self, P: sp.csr_matrix, gamma: float) -> PermutedILU:
         """The preconditioner for Λ = I − γP; built from this P when a rebuild is due."""
         if self.ilu is None or self.age >= self.refresh:
