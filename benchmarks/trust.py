@@ -70,6 +70,11 @@ SETTINGS: dict[str, dict] = {
     "mirror, step 4": {"model_step": 4},
     # The support kernel with the full action widening (``FitConfig.support_widening``).
     "support widening 1": {"support_widening": 1.0},
+    # Mountain car's model step (its task's is 1) and a longer cart-pole horizon, both
+    # measured and not adopted (results/trust_mc_model_step.md, trust_cartpole_gamma.md).
+    "model step 2": {"model_step": 2},
+    "model step 4": {"model_step": 4},
+    "gamma 0.999": {"gamma": 0.999},
 }
 DEFAULT_SETTINGS = ("default (pessimism 1)", "Eq. 34 (pessimism 0)")
 
