@@ -55,6 +55,11 @@ SECTIONS = (
     ("guided_failure_starts", "24. Guided recording, a variant: starts where a rollout failed"),
     ("skeleton", "25. Krylov preconditioner: the skeleton's size m"),
     ("trust_pendulum_10k", "26. Trust, pendulum 10⁴ random samples on 10 seeds (the default)"),
+    ("trust_mc_model_step", "27. Trust, a candidate not adopted: mountain car's model step"),
+    (
+        "trust_cartpole_gamma",
+        "28. Trust, a candidate not adopted: a longer cart-pole horizon (γ 0.999)",
+    ),
 )
 
 
