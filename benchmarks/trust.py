@@ -75,6 +75,9 @@ SETTINGS: dict[str, dict] = {
     "model step 2": {"model_step": 2},
     "model step 4": {"model_step": 4},
     "gamma 0.999": {"gamma": 0.999},
+    # Half the keyboard floor's support kernel on noise-free mountain car (the floor is ¼ of
+    # the gap between levels, 0.25 there): results/trust_mc_support_narrow.md.
+    "support bandwidth 0.125": {"support_bandwidth": (0.125,)},
 }
 DEFAULT_SETTINGS = ("default (pessimism 1)", "Eq. 34 (pessimism 0)")
 
