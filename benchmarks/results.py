@@ -60,6 +60,10 @@ SECTIONS = (
         "trust_cartpole_gamma",
         "28. Trust, a candidate not adopted: a longer cart-pole horizon (γ 0.999)",
     ),
+    (
+        "trust_mc_support_narrow",
+        "29. Trust, a dropped candidate: a support kernel half the keyboard floor",
+    ),
 )
 
 
