@@ -72,8 +72,12 @@ $(PEERS)/.installed: pyproject.toml constraints.txt
 	$(PEERS)/bin/python -m pip install --quiet -c constraints.txt -e . "d3rlpy==2.8.1" "gymnasium==1.0.0"
 	touch $@
 
+# CACHE=DIR keeps every finished cell there (benchmarks.cells.CellCache): a stopped run, or
+# one with more SEEDS, computes only the cells it lacks.
+CACHE ?=
 bench-peers: install peers-venv
-	SDL_VIDEODRIVER=dummy $(PEERS)/bin/python -m benchmarks.peers
+	SDL_VIDEODRIVER=dummy $(PEERS)/bin/python -m benchmarks.peers $(if $(SEEDS),--seeds $(SEEDS)) \
+		$(if $(CACHE),--cache $(CACHE))
 	$(PY) -m benchmarks.results
 
 bench-quick: install

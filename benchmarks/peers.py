@@ -18,19 +18,28 @@ d3rlpy pins ``gymnasium==1.0.0``, so this runs in its own environment, ``.venv-p
 the same process with the same code as ``benchmarks/trust.py``.
 
     .venv-peers/bin/python -m benchmarks.peers [--quick] [--seeds N] [--steps N] [--out FILE]
+        [--cache DIR]
+
+``--cache DIR`` keeps each finished cell (``benchmarks.cells.CellCache``), keyed by the cell,
+a fingerprint of its recorded data, the library versions and the code it runs — all of
+``nopg_cli`` for NOPG-D, the evaluation's modules for the d3rlpy algorithms — so a run can
+be stopped and continued, or widened to more seeds, at the cost of only the cells it lacks.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import platform
 import sys
 import time
+from collections.abc import Iterator
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.cells import add_cell_arguments, run_cells
+from benchmarks.cells import CellCache, add_cell_arguments, run_cached, run_cells, source_hash
 from benchmarks.common import RESULTS, fmt_ci, table, write_report
 from benchmarks.trust import CASES, QUICK_CASES, Case, case_demos, label, run_cell, works
 
@@ -99,6 +108,32 @@ def run(cell: tuple[Case, int, str, int]) -> dict:
     return run_peer(case, seed, method, steps)
 
 
+REPO = Path(__file__).resolve().parent.parent
+# What a cell's result depends on in the code, besides its recorded data (fingerprinted).
+NOPG_SOURCES = ("nopg_cli", "benchmarks/trust.py", "benchmarks/peers.py")
+PEER_SOURCES = ("nopg_cli/evaluate.py", "nopg_cli/tasks", "nopg_cli/envs", "benchmarks/peers.py")
+
+
+def _version(package: str) -> str:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return "absent"
+
+
+def cell_keys(cells: list[tuple[Case, int, str, int]]) -> list[str]:
+    """``CellCache`` keys: the cell, its data's fingerprint (recorded here, a second per
+    seed), the code it runs and the versions of Python and the libraries it uses."""
+    from nopg_cli.fit import fingerprint
+
+    data = {(c, s): fingerprint(case_demos(c, s)[1]) for c, s in {(c, s) for c, s, _, _ in cells}}
+    code = {True: source_hash(REPO, NOPG_SOURCES), False: source_hash(REPO, PEER_SOURCES)}
+    versions = [platform.python_version(), *(_version(p) for p in
+                ("torch", "numpy", "gymnasium", "d3rlpy"))]  # fmt: skip
+    return [CellCache.key(repr(c), s, m, n, data[(c, s)], code[m == NOPG], versions)
+            for c, s, m, n in cells]  # fmt: skip
+
+
 def report(rows: list[dict], cases: tuple[Case, ...], seeds: int, steps: int) -> str:
     methods = (NOPG, *PEERS)
     lines = []
@@ -157,6 +192,7 @@ def main(argv: list[str] | None = None) -> None:
     add_cell_arguments(p)
     p.add_argument("--cases", default=None, help="comma-separated indices of trust's cases")
     p.add_argument("--out", type=Path, default=RESULTS / "peers.md")
+    p.add_argument("--cache", type=Path, default=None, help="keep finished cells here")
     args = p.parse_args(argv)
     seeds = args.seeds or (1 if args.quick else 5)
     steps = args.steps or (200 if args.quick else 10_000)
@@ -167,18 +203,37 @@ def main(argv: list[str] | None = None) -> None:
     cells = [(c, s, m, updates if m == NOPG else steps)
              for c in cases for s in range(seeds) for m in (NOPG, *PEERS)]  # fmt: skip
     t0 = time.perf_counter()
-    rows = []
-    for r in run_cells(run, cells, args.jobs, args.backend):
+    rows, reused = [], 0
+    results: Iterator[tuple[dict, bool]]
+    if args.cache is None:
+        results = ((r, False) for r in run_cells(run, cells, args.jobs, args.backend))
+    else:
+        results = run_cached(run, cells, cell_keys(cells), CellCache(args.cache), args.jobs,
+                             args.backend, encode=_encode, decode=_decode)  # fmt: skip
+    for r, cached in results:
         rows.append(r)
+        reused += cached
         print(
             f"{label(r['case'])} seed {r['seed']} {r['method']}: works {r['works']}, "
-            f"return {r['return']:.1f}, {r['fit_s']:.0f} s",
+            f"return {r['return']:.1f}, {r['fit_s']:.0f} s{' (cached)' if cached else ''}",
             file=sys.stderr,
             flush=True,
         )
     body = report(rows, cases, seeds, steps)
+    if reused:
+        body += (f"\n{reused} of {len(cells)} cells came from the cache (`--cache`; the same "
+                 "code, data and library versions); their 'train s' are from the run that "
+                 "computed them.\n")  # fmt: skip
     body += f"\nWhole run: {(time.perf_counter() - t0) / 60:.1f} min on {args.jobs} jobs.\n"
     write_report(args.out, "Peers: d3rlpy's offline RL on the trust cases", body, threads=1)
+
+
+def _encode(r: dict) -> dict:
+    return {k: v for k, v in r.items() if k != "case"}  # the cell gives the case back
+
+
+def _decode(cell: tuple[Case, int, str, int], stored: dict) -> dict:
+    return {**stored, "case": cell[0]}
 
 
 if __name__ == "__main__":

@@ -89,21 +89,27 @@ def test_hand_written_notes_are_labelled_and_flagged_when_stale(tmp_path):
 
 def test_peers_quick_mode_in_its_own_environment(tmp_path):
     """The peers benchmark runs in .venv-peers (d3rlpy pins gymnasium 1.0.0): make builds it,
-    and the quick run writes a row for NOPG-D and each d3rlpy algorithm on the same data."""
+    and the quick run writes a row for NOPG-D and each d3rlpy algorithm on the same data. Run
+    again on its ``--cache``, it computes nothing and writes the same table."""
     import os
     import subprocess
     from pathlib import Path
 
     repo = Path(__file__).resolve().parent.parent
     subprocess.run(["make", "--no-print-directory", "peers-venv"], cwd=repo, check=True)
-    out = tmp_path / "peers.md"
     env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
-    subprocess.run(
-        [str(repo / ".venv-peers/bin/python"), "-m", "benchmarks.peers", "--quick", "--jobs",
-         "1", "--out", str(out)],
-        cwd=repo, env=env, check=True, capture_output=True,
-    )  # fmt: skip
-    text = out.read_text()
+    texts = []
+    for name in ("peers.md", "again.md"):
+        subprocess.run(
+            [str(repo / ".venv-peers/bin/python"), "-m", "benchmarks.peers", "--quick", "--jobs",
+             "1", "--out", str(tmp_path / name), "--cache", str(tmp_path / "cache")],
+            cwd=repo, env=env, check=True, capture_output=True,
+        )  # fmt: skip
+        texts.append((tmp_path / name).read_text())
+    text, again = texts
+    assert "came from the cache" not in text and "5 of 5 cells came from the cache" in again
+    rows = [[line for line in t.splitlines() if line.startswith("| ")] for t in texts]
+    assert len(rows[0]) == 6 and rows[1] == rows[0]  # the header and five methods
     assert re.search(r"commit \w+.*, \d+ CPUs", text)
     for method in ("NOPG-D", "BC", "TD3+BC", "IQL", "CQL"):
         assert re.search(rf"^\| mountaincar, 2 demos \| {re.escape(method)} \| [01]/1 \|", text,

@@ -1,0 +1,98 @@
+"""The benchmarks' cell cache: a continued run computes only the cells it lacks, and a
+change to what a cell depends on misses the cache instead of reusing a stale result."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from benchmarks.cells import CellCache, run_cached, source_hash
+
+
+def square_and_mark(cell: tuple[str, int]) -> dict:
+    """A cell that leaves a file behind each time it really runs (in a pool worker)."""
+    marks, x = cell
+    Path(marks, f"{x}.{os.getpid()}.{os.urandom(4).hex()}").touch()
+    return {"x": x, "y": x * x}
+
+
+def runs(marks: Path) -> list[int]:
+    return sorted(int(p.name.split(".")[0]) for p in marks.iterdir())
+
+
+def test_a_continued_run_computes_only_the_missing_cells(tmp_path):
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    cache = CellCache(tmp_path / "cache")
+    cells = [(str(marks), x) for x in range(4)]
+    keys = [CellCache.key("square", x) for x in range(4)]
+    first = list(run_cached(square_and_mark, cells, keys, cache, jobs=2, backend="pool"))
+    assert [r for r, _ in first] == [{"x": x, "y": x * x} for x in range(4)]
+    assert [c for _, c in first] == [False] * 4 and runs(marks) == [0, 1, 2, 3]
+
+    # Two more cells, and one stored result damaged (a half-written file from a kill).
+    (tmp_path / "cache" / f"{keys[1]}.json").write_text('{"x": 1, "y"')
+    more = [*cells, (str(marks), 4), (str(marks), 5)]
+    more_keys = [*keys, CellCache.key("square", 4), CellCache.key("square", 5)]
+    second = list(run_cached(square_and_mark, more, more_keys, cache, jobs=2, backend="pool"))
+    assert [r["y"] for r, _ in second] == [0, 1, 4, 9, 16, 25]
+    assert [c for _, c in second] == [True, False, True, True, False, False]
+    assert runs(marks) == [0, 1, 1, 2, 3, 4, 5]
+    assert not list((tmp_path / "cache").glob(".*.tmp"))  # every write was renamed into place
+
+
+def test_encode_and_decode_carry_what_json_cannot(tmp_path):
+    cache = CellCache(tmp_path)
+    cells = [(str(tmp_path), 3)]
+    keys = [CellCache.key("sq", 3)]
+
+    def encode(r: dict) -> dict:
+        return {"y": r["y"]}
+
+    def decode(cell, stored: dict) -> dict:
+        return {"x": cell[1], **stored}
+
+    fresh = list(run_cached(square_and_mark, cells, keys, cache, 1, "pool", encode, decode))
+    again = list(run_cached(square_and_mark, cells, keys, cache, 1, "pool", encode, decode))
+    assert json.loads((tmp_path / f"{keys[0]}.json").read_text()) == {"y": 9}
+    assert fresh == [({"x": 3, "y": 9}, False)] and again == [({"x": 3, "y": 9}, True)]
+
+
+def test_source_hash_follows_every_file_it_covers(tmp_path):
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "a.py").write_text("A = 1\n")
+    (tmp_path / "pkg" / "notes.txt").write_text("not code\n")
+    (tmp_path / "run.py").write_text("print()\n")
+    h = source_hash(tmp_path, ("pkg", "run.py"))
+    assert h == source_hash(tmp_path, ("pkg", "run.py"))
+    (tmp_path / "pkg" / "notes.txt").write_text("still not code\n")
+    assert source_hash(tmp_path, ("pkg", "run.py")) == h
+    (tmp_path / "pkg" / "b.py").write_text("")
+    h2 = source_hash(tmp_path, ("pkg", "run.py"))
+    assert h2 != h
+    (tmp_path / "run.py").write_text("print(1)\n")
+    assert source_hash(tmp_path, ("pkg", "run.py")) != h2
+
+
+def test_peer_keys_follow_the_code_each_method_runs(tmp_path, monkeypatch):
+    """A NOPG-D cell's key changes with any nopg source, a d3rlpy cell's only with the
+    evaluation's; both change with the seed (other data) and differ between methods."""
+    from benchmarks import peers
+    from benchmarks.trust import CASES
+
+    for rel in ("nopg_cli/fit.py", "nopg_cli/evaluate.py", "benchmarks/peers.py"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(f"# {rel}\n")
+    monkeypatch.setattr(peers, "REPO", tmp_path)
+    monkeypatch.setattr(peers, "NOPG_SOURCES", ("nopg_cli", "benchmarks/peers.py"))
+    monkeypatch.setattr(peers, "PEER_SOURCES", ("nopg_cli/evaluate.py", "benchmarks/peers.py"))
+    cells = [(CASES[0], 0, "NOPG-D", 500), (CASES[0], 0, "BC", 3000), (CASES[0], 1, "BC", 3000)]
+    nopg, bc, bc_seed1 = peers.cell_keys(cells)
+    assert len({nopg, bc, bc_seed1}) == 3
+    (tmp_path / "nopg_cli/fit.py").write_text("# changed\n")
+    nopg2, bc2, _ = peers.cell_keys(cells)
+    assert nopg2 != nopg and bc2 == bc
+    (tmp_path / "nopg_cli/evaluate.py").write_text("# changed\n")
+    nopg3, bc3, _ = peers.cell_keys(cells)
+    assert nopg3 != nopg2 and bc3 != bc2
