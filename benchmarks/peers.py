@@ -22,13 +22,15 @@ the same process with the same code as ``benchmarks/trust.py``.
 
 ``--cache DIR`` keeps each finished cell (``benchmarks.cells.CellCache``), keyed by the cell,
 a fingerprint of its recorded data, the library versions and the code it runs — all of
-``nopg_cli`` for NOPG-D, the evaluation's modules for the d3rlpy algorithms — so a run can
-be stopped and continued, or widened to more seeds, at the cost of only the cells it lacks.
+``nopg_cli`` for NOPG-D, the evaluation's modules and this file's cell functions for the
+d3rlpy algorithms — so a run can be stopped and continued, or widened to more seeds, at
+the cost of only the cells it lacks.
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import platform
 import sys
@@ -109,9 +111,17 @@ def run(cell: tuple[Case, int, str, int]) -> dict:
 
 
 REPO = Path(__file__).resolve().parent.parent
-# What a cell's result depends on in the code, besides its recorded data (fingerprinted).
-NOPG_SOURCES = ("nopg_cli", "benchmarks/trust.py", "benchmarks/peers.py")
-PEER_SOURCES = ("nopg_cli/evaluate.py", "nopg_cli/tasks", "nopg_cli/envs", "benchmarks/peers.py")
+# What a cell's result depends on in the code, besides its recorded data (fingerprinted)
+# and the functions that run it (``cell_code``): a change to this file's report keeps them.
+NOPG_SOURCES = ("nopg_cli", "benchmarks/trust.py")
+PEER_SOURCES = ("nopg_cli/evaluate.py", "nopg_cli/tasks", "nopg_cli/envs")
+
+
+def cell_code(nopg: bool) -> str:
+    """The code a NOPG-D or a d3rlpy cell runs: its source files' hash and the functions."""
+    funcs = (run,) if nopg else (run, run_peer, make_peer, works)
+    files = source_hash(REPO, NOPG_SOURCES if nopg else PEER_SOURCES)
+    return CellCache.key(files, *(inspect.getsource(f) for f in funcs))
 
 
 def _version(package: str) -> str:
@@ -127,7 +137,7 @@ def cell_keys(cells: list[tuple[Case, int, str, int]]) -> list[str]:
     from nopg_cli.fit import fingerprint
 
     data = {(c, s): fingerprint(case_demos(c, s)[1]) for c, s in {(c, s) for c, s, _, _ in cells}}
-    code = {True: source_hash(REPO, NOPG_SOURCES), False: source_hash(REPO, PEER_SOURCES)}
+    code = {True: cell_code(True), False: cell_code(False)}
     versions = [platform.python_version(), *(_version(p) for p in
                 ("torch", "numpy", "gymnasium", "d3rlpy"))]  # fmt: skip
     return [CellCache.key(repr(c), s, m, n, data[(c, s)], code[m == NOPG], versions)

@@ -81,12 +81,12 @@ def test_peer_keys_follow_the_code_each_method_runs(tmp_path, monkeypatch):
     from benchmarks import peers
     from benchmarks.trust import CASES
 
-    for rel in ("nopg_cli/fit.py", "nopg_cli/evaluate.py", "benchmarks/peers.py"):
+    for rel in ("nopg_cli/fit.py", "nopg_cli/evaluate.py"):
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_text(f"# {rel}\n")
     monkeypatch.setattr(peers, "REPO", tmp_path)
-    monkeypatch.setattr(peers, "NOPG_SOURCES", ("nopg_cli", "benchmarks/peers.py"))
-    monkeypatch.setattr(peers, "PEER_SOURCES", ("nopg_cli/evaluate.py", "benchmarks/peers.py"))
+    monkeypatch.setattr(peers, "NOPG_SOURCES", ("nopg_cli",))
+    monkeypatch.setattr(peers, "PEER_SOURCES", ("nopg_cli/evaluate.py",))
     cells = [(CASES[0], 0, "NOPG-D", 500), (CASES[0], 0, "BC", 3000), (CASES[0], 1, "BC", 3000)]
     nopg, bc, bc_seed1 = peers.cell_keys(cells)
     assert len({nopg, bc, bc_seed1}) == 3
