@@ -9,7 +9,8 @@ pendulum one episode from the bottom, works = return ≥ −500; cart-pole 5 epi
 all balance 10⁴ steps). Every d3rlpy algorithm runs with its config's defaults except one
 setting each needs here: a ``MinMaxActionScaler`` on the task's action bounds (their actors
 end in tanh, so without it pendulum's ±2 and cart-pole's ±24 would be out of reach), and
-``--steps`` gradient steps (default 10⁴; d3rlpy's own examples train for 10⁵–10⁶ on D4RL).
+``--steps`` gradient steps (default 3 000, as in the published table, where CQL already takes
+8 minutes a cell on one core; d3rlpy's own examples train for 10⁵–10⁶ on D4RL).
 The transitions go in as d3rlpy's ``MDPDataset`` (observations, actions, rewards,
 terminals, timeouts): the same arrays a Minari export of the recording holds.
 
@@ -198,14 +199,14 @@ def main(argv: list[str] | None = None) -> None:
         "--quick", action="store_true", help="one mountaincar cell, 1 seed, 200 steps, 20 updates"
     )
     p.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default 5; quick 1)")
-    p.add_argument("--steps", type=int, default=None, help="d3rlpy gradient steps (10⁴)")
+    p.add_argument("--steps", type=int, default=None, help="d3rlpy gradient steps (3000)")
     add_cell_arguments(p)
     p.add_argument("--cases", default=None, help="comma-separated indices of trust's cases")
     p.add_argument("--out", type=Path, default=RESULTS / "peers.md")
     p.add_argument("--cache", type=Path, default=None, help="keep finished cells here")
     args = p.parse_args(argv)
     seeds = args.seeds or (1 if args.quick else 5)
-    steps = args.steps or (200 if args.quick else 10_000)
+    steps = args.steps or (200 if args.quick else 3000)
     cases = QUICK_CASES[:1] if args.quick else CASES
     if args.cases:
         cases = tuple(CASES[int(i)] for i in args.cases.split(","))
