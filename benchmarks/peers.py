@@ -235,7 +235,8 @@ def main(argv: list[str] | None = None) -> None:
         body += (f"\n{reused} of {len(cells)} cells came from the cache (`--cache`; the same "
                  "code, data and library versions); their 'train s' are from the run that "
                  "computed them.\n")  # fmt: skip
-    body += f"\nWhole run: {(time.perf_counter() - t0) / 60:.1f} min on {args.jobs} jobs.\n"
+    what = "This run" if reused else "Whole run"  # cached cells' time was spent before
+    body += f"\n{what}: {(time.perf_counter() - t0) / 60:.1f} min on {args.jobs} jobs.\n"
     write_report(args.out, "Peers: d3rlpy's offline RL on the trust cases", body, threads=1)
 
 
