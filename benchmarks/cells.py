@@ -15,7 +15,7 @@ import hashlib
 import json
 import os
 from collections.abc import Callable, Hashable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -38,10 +38,10 @@ def default_backend() -> str:
     return "ray" if os.environ.get("RAY_ADDRESS") else "pool"
 
 
-def run_cells(
+def completed(
     fn: Callable[[Any], Any], cells: Sequence[Any], jobs: int, backend: str | None = None
-) -> Iterator[Any]:
-    """``fn(cell)`` for every cell, yielded in the cells' order as they complete in it.
+) -> Iterator[tuple[int, Any]]:
+    """``(i, fn(cells[i]))`` for every cell, in the order the cells finish.
 
     jobs: cells at once (pool: processes; local Ray: CPUs). backend: "pool", "ray" or None
     (``default_backend``).
@@ -51,7 +51,9 @@ def run_cells(
         raise ValueError(f"backend must be one of {BACKENDS}, not {backend!r}")
     if backend == "pool":
         with ProcessPoolExecutor(max_workers=jobs) as pool:
-            yield from pool.map(fn, cells)
+            futures = {pool.submit(fn, c): i for i, c in enumerate(cells)}
+            for f in as_completed(futures):
+                yield futures[f], f.result()
         return
     import ray
 
@@ -63,12 +65,28 @@ def run_cells(
                  include_dashboard=False, log_to_driver=False)  # fmt: skip
     try:
         task = ray.remote(num_cpus=1)(fn)
-        refs = [task.remote(c) for c in cells]
-        for ref in refs:
-            yield ray.get(ref)
+        refs = {task.remote(c): i for i, c in enumerate(cells)}
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1)
+            for ref in done:
+                yield refs.pop(ref), ray.get(ref)
     finally:
         if started:
             ray.shutdown()
+
+
+def run_cells(
+    fn: Callable[[Any], Any], cells: Sequence[Any], jobs: int, backend: str | None = None
+) -> Iterator[Any]:
+    """``fn(cell)`` for every cell, yielded in the cells' order (``completed``'s results,
+    each held back until the cells before it are done)."""
+    done: dict[int, Any] = {}
+    head = 0
+    for i, r in completed(fn, cells, jobs, backend):
+        done[i] = r
+        while head in done:
+            yield done.pop(head)
+            head += 1
 
 
 def results_by_cell(
@@ -89,6 +107,13 @@ def source_hash(root: Path, paths: Sequence[str]) -> str:
         for f in files:
             h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
     return h.hexdigest()
+
+
+def _plain(o: Any) -> Any:
+    """numpy scalars as the Python values they hold (a bool stays a bool); nothing else."""
+    if hasattr(o, "item") and type(o).__module__ == "numpy":
+        return o.item()
+    raise TypeError(f"a cell's result holds {type(o).__name__}, which JSON cannot store")
 
 
 class CellCache:
@@ -118,7 +143,7 @@ class CellCache:
         """Written whole or not at all (a temporary file renamed over the name)."""
         self.root.mkdir(parents=True, exist_ok=True)
         tmp = self.root / f".{key}.{os.getpid()}.tmp"
-        tmp.write_text(json.dumps(value, default=float))
+        tmp.write_text(json.dumps(value, default=_plain))
         os.replace(tmp, self.root / f"{key}.json")
 
 
@@ -133,15 +158,21 @@ def run_cached(
     decode: Callable[[Any, dict], dict] = lambda cell, r: r,
 ) -> Iterator[tuple[dict, bool]]:
     """``(fn(cell), from_cache)`` for every cell in the cells' order: ``cache``'s result where
-    it holds ``keys[i]``, else a fresh one from ``run_cells``, stored as soon as it arrives.
-    ``encode`` makes a result JSON-safe, ``decode`` rebuilds it from the stored form."""
+    it holds ``keys[i]``, else a fresh one, stored the moment its cell finishes (out of
+    order: a stop loses only the cells still running). ``encode`` makes a result JSON-safe,
+    ``decode`` rebuilds it from the stored form."""
     stored = [cache.get(k) for k in keys]
-    fresh = run_cells(fn, [c for c, s in zip(cells, stored, strict=True) if s is None], jobs,
-                      backend)  # fmt: skip
-    for cell, key, s in zip(cells, keys, stored, strict=True):
+    todo = [i for i, s in enumerate(stored) if s is None]
+    # A generator: no pool or Ray starts unless a cell is missing.
+    fresh = completed(fn, [cells[i] for i in todo], jobs, backend)
+    results: dict[int, dict] = {}
+    for pos, cell in enumerate(cells):
+        s = stored[pos]
         if s is not None:
             yield decode(cell, s), True
             continue
-        r = next(fresh)
-        cache.put(key, encode(r))
-        yield r, False
+        while pos not in results:
+            j, r = next(fresh)
+            cache.put(keys[todo[j]], encode(r))
+            results[todo[j]] = r
+        yield results.pop(pos), False

@@ -23,9 +23,9 @@ the same process with the same code as ``benchmarks/trust.py``.
 
 ``--cache DIR`` keeps each finished cell (``benchmarks.cells.CellCache``), keyed by the cell,
 a fingerprint of its recorded data, the library versions and the code it runs — all of
-``nopg_cli`` for NOPG-D, the evaluation's modules and this file's cell functions for the
-d3rlpy algorithms — so a run can be stopped and continued, or widened to more seeds, at
-the cost of only the cells it lacks.
+``nopg_cli`` and ``benchmarks/trust.py`` for NOPG-D, the evaluation's modules and this
+file's cell functions for the d3rlpy algorithms — so a run can be stopped and continued,
+or widened to more seeds, at the cost of only the cells it lacks.
 """
 
 from __future__ import annotations
@@ -134,13 +134,14 @@ def _version(package: str) -> str:
 
 def cell_keys(cells: list[tuple[Case, int, str, int]]) -> list[str]:
     """``CellCache`` keys: the cell, its data's fingerprint (recorded here, a second per
-    seed), the code it runs and the versions of Python and the libraries it uses."""
+    seed), the code it runs, the CPU architecture and the versions of Python and the
+    libraries it uses."""
     from nopg_cli.fit import fingerprint
 
     data = {(c, s): fingerprint(case_demos(c, s)[1]) for c, s in {(c, s) for c, s, _, _ in cells}}
     code = {True: cell_code(True), False: cell_code(False)}
-    versions = [platform.python_version(), *(_version(p) for p in
-                ("torch", "numpy", "gymnasium", "d3rlpy"))]  # fmt: skip
+    versions = [platform.machine(), platform.python_version(), *(_version(p) for p in
+                ("torch", "numpy", "scipy", "gymnasium", "d3rlpy"))]  # fmt: skip
     return [CellCache.key(repr(c), s, m, n, data[(c, s)], code[m == NOPG], versions)
             for c, s, m, n in cells]  # fmt: skip
 
@@ -232,9 +233,10 @@ def main(argv: list[str] | None = None) -> None:
         )
     body = report(rows, cases, seeds, steps)
     if reused:
-        body += (f"\n{reused} of {len(cells)} cells came from the cache (`--cache`; the same "
-                 "code, data and library versions); their 'train s' are from the run that "
-                 "computed them.\n")  # fmt: skip
+        body += (f"\n{reused} of {len(cells)} cells came from the cache (`--cache`; computed "
+                 "by an earlier run, perhaps at another commit, with the same code for the "
+                 "cell, data and library versions); their 'train s' are from that run.\n"
+                 )  # fmt: skip
     what = "This run" if reused else "Whole run"  # cached cells' time was spent before
     body += f"\n{what}: {(time.perf_counter() - t0) / 60:.1f} min on {args.jobs} jobs.\n"
     write_report(args.out, "Peers: d3rlpy's offline RL on the trust cases", body, threads=1)

@@ -5,7 +5,12 @@ from __future__ import annotations
 
 import json
 import os
+import threading
+import time
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 from benchmarks.cells import CellCache, run_cached, source_hash
 
@@ -40,6 +45,47 @@ def test_a_continued_run_computes_only_the_missing_cells(tmp_path):
     assert [c for _, c in second] == [True, False, True, True, False, False]
     assert runs(marks) == [0, 1, 1, 2, 3, 4, 5]
     assert not list((tmp_path / "cache").glob(".*.tmp"))  # every write was renamed into place
+
+
+def wait_for_release(cell: tuple[str, int]) -> dict:
+    """Cell 0 runs until the test creates ``release``; the others return at once."""
+    folder, x = cell
+    deadline = time.monotonic() + 120
+    while x == 0 and not Path(folder, "release").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return {"x": x}
+
+
+def test_finished_cells_are_stored_while_an_earlier_one_still_runs(tmp_path):
+    """A stop loses only the running cells: results are stored as cells finish, not when
+    their turn comes in the cells' order."""
+    cache = CellCache(tmp_path / "cache")
+    cells = [(str(tmp_path), x) for x in range(4)]
+    keys = [CellCache.key("wait", x) for x in range(4)]
+    out: list = []
+    runner = threading.Thread(
+        target=lambda: out.extend(run_cached(wait_for_release, cells, keys, cache, 2, "pool"))
+    )
+    runner.start()
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not all(cache.get(k) for k in keys[1:]):
+            time.sleep(0.05)
+        stored_early = [cache.get(k) for k in keys]
+    finally:
+        (tmp_path / "release").touch()
+        runner.join(timeout=120)
+    assert stored_early == [None, {"x": 1}, {"x": 2}, {"x": 3}]
+    assert out == [({"x": x}, False) for x in range(4)]
+
+
+def test_numpy_values_keep_their_type_and_other_objects_are_refused(tmp_path):
+    cache = CellCache(tmp_path)
+    cache.put("a", {"works": np.bool_(True), "n": np.int64(3), "r": np.float32(0.5)})
+    assert cache.get("a") == {"works": True, "n": 3, "r": 0.5}
+    assert isinstance((cache.get("a") or {})["works"], bool)
+    with pytest.raises(TypeError, match="set"):
+        cache.put("b", {"flags": {"overrated"}})
 
 
 def test_encode_and_decode_carry_what_json_cannot(tmp_path):
@@ -96,3 +142,15 @@ def test_peer_keys_follow_the_code_each_method_runs(tmp_path, monkeypatch):
     (tmp_path / "nopg_cli/evaluate.py").write_text("# changed\n")
     nopg3, bc3, _ = peers.cell_keys(cells)
     assert nopg3 != nopg2 and bc3 != bc2
+    # The cell's functions, its data and the library versions are in the key too.
+    monkeypatch.setattr(peers, "works", lambda task, episodes: True)
+    nopg4, bc4, _ = peers.cell_keys(cells)
+    assert nopg4 == nopg3 and bc4 != bc3
+    import nopg_cli.fit
+
+    monkeypatch.setattr(nopg_cli.fit, "fingerprint", lambda demos: "other data")
+    nopg5, bc5, _ = peers.cell_keys(cells)
+    assert nopg5 != nopg4 and bc5 != bc4
+    monkeypatch.setattr(peers, "_version", lambda package: "9.9")
+    nopg6, bc6, _ = peers.cell_keys(cells)
+    assert nopg6 != nopg5 and bc6 != bc5
