@@ -64,6 +64,7 @@ SECTIONS = (
         "trust_mc_support_narrow",
         "29. Trust, a dropped candidate: a support kernel half the keyboard floor",
     ),
+    ("peers_5seeds_partial", "30. Peers on 5 seeds, the first two cases (built with the cache)"),
 )
 
 
