@@ -87,23 +87,46 @@ def test_hand_written_notes_are_labelled_and_flagged_when_stale(tmp_path):
     assert "rerun at commit def5678; reread this" in results.build(reports, notes)
 
 
+def _run_or_show_why(cmd, **kwargs):
+    """Run ``cmd``; on failure, fail with the end of its output. CI's log shows a test's
+    captured output cut in the middle, which hid why ``make peers-venv`` failed once (pip's
+    one-line warnings about absent local indexes fill the head)."""
+    import subprocess
+
+    done = subprocess.run(cmd, capture_output=True, text=True, **kwargs)
+    if done.returncode != 0:
+        lines = [line for line in (done.stdout + done.stderr).splitlines()
+                 if "is ignored: it is neither a file nor a directory" not in line]  # fmt: skip
+        pytest.fail(f"{' '.join(map(str, cmd))} exited {done.returncode}:\n"
+                    + "\n".join(lines[-40:]), pytrace=False)  # fmt: skip
+
+
+def test_a_failed_setup_command_shows_its_last_lines_not_pips_index_warnings():
+    warning = "WARNING: Location 'file:///opt/x' is ignored: it is neither a file nor a directory."
+    noisy = f'for i in 1 2; do echo "{warning}" >&2; done; echo "ERROR: No space left" >&2; exit 3'
+    with pytest.raises(pytest.fail.Exception) as failed:
+        _run_or_show_why(["sh", "-c", noisy])
+    head, shown = str(failed.value).split("\n", 1)
+    assert "exited 3" in head and shown == "ERROR: No space left"
+    _run_or_show_why(["true"])
+
+
 def test_peers_quick_mode_in_its_own_environment(tmp_path):
     """The peers benchmark runs in .venv-peers (d3rlpy pins gymnasium 1.0.0): make builds it,
     and the quick run writes a row for NOPG-D and each d3rlpy algorithm on the same data. Run
     again on its ``--cache``, it computes nothing and writes the same table."""
     import os
-    import subprocess
     from pathlib import Path
 
     repo = Path(__file__).resolve().parent.parent
-    subprocess.run(["make", "--no-print-directory", "peers-venv"], cwd=repo, check=True)
+    _run_or_show_why(["make", "--no-print-directory", "peers-venv"], cwd=repo)
     env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
     texts = []
     for name in ("peers.md", "again.md"):
-        subprocess.run(
+        _run_or_show_why(
             [str(repo / ".venv-peers/bin/python"), "-m", "benchmarks.peers", "--quick", "--jobs",
              "1", "--out", str(tmp_path / name), "--cache", str(tmp_path / "cache")],
-            cwd=repo, env=env, check=True, capture_output=True,
+            cwd=repo, env=env,
         )  # fmt: skip
         texts.append((tmp_path / name).read_text())
     text, again = texts
