@@ -11,6 +11,7 @@ Ray is a benchmark dependency (the ``bench`` extra), never imported by nopg itse
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import os
@@ -50,10 +51,16 @@ def completed(
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, not {backend!r}")
     if backend == "pool":
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
+        pool = ProcessPoolExecutor(max_workers=jobs)
+        try:
             futures = {pool.submit(fn, c): i for i, c in enumerate(cells)}
             for f in as_completed(futures):
-                yield futures[f], f.result()
+                yield futures[f], _result(f.result, cells[futures[f]])
+        finally:
+            # A failed cell (or a stopped caller) cancels the cells not yet started: the
+            # pool's own exit would run all of them first — hours, for a peers run — and
+            # only then raise.
+            pool.shutdown(wait=True, cancel_futures=True)
         return
     import ray
 
@@ -63,16 +70,30 @@ def completed(
         # A cluster brings its own CPUs; a local Ray gets `jobs` of this machine's.
         ray.init(address=address or None, num_cpus=None if address else jobs,
                  include_dashboard=False, log_to_driver=False)  # fmt: skip
+    refs: dict[Any, int] = {}
     try:
         task = ray.remote(num_cpus=1)(fn)
         refs = {task.remote(c): i for i, c in enumerate(cells)}
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
             for ref in done:
-                yield refs.pop(ref), ray.get(ref)
+                i = refs.pop(ref)
+                yield i, _result(functools.partial(ray.get, ref), cells[i])
     finally:
+        for ref in refs:  # after a failure: the cells not yet done
+            ray.cancel(ref)
         if started:
             ray.shutdown()
+
+
+def _result(get: Callable[[], Any], cell: Any) -> Any:
+    """``get()``, with the cell named on the error it raises (a pool's traceback is the
+    worker's, with no sign of which of a run's cells failed)."""
+    try:
+        return get()
+    except Exception as e:
+        e.add_note(f"in the benchmark cell {cell!r}")
+        raise
 
 
 def run_cells(

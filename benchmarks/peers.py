@@ -65,6 +65,15 @@ def make_peer(name: str, low: np.ndarray, high: np.ndarray, seed: int):
     return configs[name](action_scaler=scaler).create(device="cpu:0")
 
 
+def peer_flags(terminated: np.ndarray, truncated: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """d3rlpy's terminals and timeouts (float32, (n,)) from our per-step flags (bool, (n,)).
+
+    Gymnasium flags a goal reached on the time limit's last step as both terminated and
+    truncated (10 mountain car demos, seed 2); d3rlpy refuses that, and the goal is what
+    the value must see, so such a step is a terminal, not a timeout."""
+    return terminated.astype(np.float32), (truncated & ~terminated).astype(np.float32)
+
+
 def run_peer(case: Case, seed: int, name: str, steps: int) -> dict:
     import d3rlpy
     import torch
@@ -74,14 +83,15 @@ def run_peer(case: Case, seed: int, name: str, steps: int) -> dict:
 
     torch.set_num_threads(1)
     task, demos = case_demos(case, seed)
+    terminals, timeouts = peer_flags(demos.terminated, demos.truncated)
     # Keyboard actions (−1 / 0 / +1) would make d3rlpy guess a discrete action space.
     dataset = d3rlpy.dataset.MDPDataset(
         action_space=d3rlpy.constants.ActionSpace.CONTINUOUS,
         observations=demos.observations.astype(np.float32),
         actions=demos.actions.astype(np.float32),
         rewards=demos.rewards.astype(np.float32),
-        terminals=demos.terminated.astype(np.float32),
-        timeouts=demos.truncated.astype(np.float32),
+        terminals=terminals,
+        timeouts=timeouts,
     )
     low, high = task.action_bounds()
     algo = make_peer(name, low, high, seed)
@@ -120,7 +130,7 @@ PEER_SOURCES = ("nopg_cli/evaluate.py", "nopg_cli/tasks", "nopg_cli/envs")
 
 def cell_code(nopg: bool) -> str:
     """The code a NOPG-D or a d3rlpy cell runs: its source files' hash and the functions."""
-    funcs = (run,) if nopg else (run, run_peer, make_peer, works)
+    funcs = (run,) if nopg else (run, run_peer, peer_flags, make_peer, works)
     files = source_hash(REPO, NOPG_SOURCES if nopg else PEER_SOURCES)
     return CellCache.key(files, *(inspect.getsource(f) for f in funcs))
 

@@ -111,6 +111,19 @@ def test_a_failed_setup_command_shows_its_last_lines_not_pips_index_warnings():
     _run_or_show_why(["true"])
 
 
+def test_a_goal_on_the_time_limits_last_step_reaches_d3rlpy_as_a_terminal():
+    """d3rlpy asserts that no step is both; gymnasium's time limit can make one so."""
+    import numpy as np
+
+    from benchmarks.peers import peer_flags
+
+    terminated = np.array([False, False, True, False, True])
+    truncated = np.array([False, False, True, True, False])
+    terminals, timeouts = peer_flags(terminated, truncated)
+    assert terminals.dtype == timeouts.dtype == np.float32
+    assert terminals.tolist() == [0, 0, 1, 0, 1] and timeouts.tolist() == [0, 0, 0, 1, 0]
+
+
 def test_peers_quick_mode_in_its_own_environment(tmp_path):
     """The peers benchmark runs in .venv-peers (d3rlpy pins gymnasium 1.0.0): make builds it,
     and the quick run writes a row for NOPG-D and each d3rlpy algorithm on the same data. Run

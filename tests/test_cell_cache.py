@@ -79,6 +79,41 @@ def test_finished_cells_are_stored_while_an_earlier_one_still_runs(tmp_path):
     assert out == [({"x": x}, False) for x in range(4)]
 
 
+def fail_on_one(cell: tuple[str, int]) -> dict:
+    """Cell 1 raises; the others mark that they started, then take a moment."""
+    folder, x = cell
+    if x == 1:
+        raise AssertionError("terminals and timeouts never become True at the same time")
+    Path(folder, f"{x}.{os.getpid()}.{os.urandom(4).hex()}").touch()
+    time.sleep(0.3)
+    return {"x": x}
+
+
+def test_a_failed_cell_stops_the_run_names_the_cell_and_keeps_the_finished_ones(tmp_path):
+    """The first peers run on 5 seeds lost an hour: a d3rlpy cell raised, and the pool's exit
+    went on to run all 190 remaining cells before the error surfaced, storing none."""
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    cache = CellCache(tmp_path / "cache")
+    cells = [(str(marks), x) for x in range(12)]
+    keys = [CellCache.key("fail", x) for x in range(12)]
+    with pytest.raises(AssertionError, match="never become True") as failed:
+        list(run_cached(fail_on_one, cells, keys, cache, jobs=1, backend="pool"))
+    assert any(f"cell ('{marks}', 1)" in note for note in failed.value.__notes__)
+    started = runs(marks)
+    assert 0 in started and len(started) < 6  # the queued cells were cancelled
+    assert cache.get(keys[0]) == {"x": 0}  # finished before the failure: kept
+
+
+def test_a_failed_cell_on_ray_names_the_cell(tmp_path, monkeypatch):
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    cells = ['{"x": 1}', '{"x"', '{"x": 3}']
+    keys = [CellCache.key("json", x) for x in cells]
+    with pytest.raises(ValueError, match="Expecting") as failed:
+        list(run_cached(json.loads, cells, keys, CellCache(tmp_path), jobs=1, backend="ray"))
+    assert "in the benchmark cell '{\"x\"'" in failed.value.__notes__
+
+
 def test_numpy_values_keep_their_type_and_other_objects_are_refused(tmp_path):
     cache = CellCache(tmp_path)
     cache.put("a", {"works": np.bool_(True), "n": np.int64(3), "r": np.float32(0.5)})
