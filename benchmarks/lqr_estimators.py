@@ -131,7 +131,9 @@ def make_dataset(seed: int, variant: str) -> Dataset:
     noise = SIGMA if variant == "s" else 0.0
     demos = record(task, "script", seed, noise, episodes=EPISODES)
     # The thesis' gradient estimators, so Eq. 34's model (tests/test_lqr_gradient.py says why).
-    cfg = FitConfig(variant=variant, k=K_ROWS[variant], mc_mu0=1, seed=seed, pessimism=0.0)
+    cfg = FitConfig(
+        variant=variant, k=K_ROWS[variant], mc_mu0=1, seed=seed, pessimism=0.0, gradient="exact"
+    )  # the thesis' estimator
     t0 = time.perf_counter()
     prep = prepare(demos, task, cfg, np.random.default_rng(seed))
     prepare_s = time.perf_counter() - t0

@@ -55,6 +55,8 @@ QUICK_CASES = (Case("mountaincar", "script", 2, None), Case("mountaincar", "scri
 SETTINGS: dict[str, dict] = {
     "default (pessimism 1)": {},
     "Eq. 34 (pessimism 0)": {"pessimism": 0.0},
+    # The default's action gradient before the state adjustment (``FitConfig.gradient``).
+    "exact gradient": {"gradient": "exact"},
     "pessimism 1, rival Eq. 34 fit": {"rival": True},
     "pessimism 1, NOPG-S": {"variant": "s"},
     "pessimism 1, 3 restarts": {"restarts": 3},

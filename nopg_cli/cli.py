@@ -687,6 +687,15 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
     "before widening]",
 )
 @click.option(
+    "--gradient",
+    type=click.Choice(["adjusted", "exact"]),
+    default=None,
+    help="NOPG-D's action gradient: the model's exact one (the thesis' Eq. 45), or adjusted "
+    "for what the neighbouring samples' state offsets explain (demonstrators act by state, "
+    "so the exact one can credit an action with the state's effect)  [default: adjusted "
+    "for NOPG-D, exact for NOPG-S]",
+)
+@click.option(
     "--refit",
     type=click.Path(dir_okay=False, path_type=Path),
     default=None,

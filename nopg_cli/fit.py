@@ -44,6 +44,7 @@ from nopg_cli.tasks import Task
 DTYPE = torch.float64
 PRECISIONS = ("auto", "float64", "float32")
 INITS = ("auto", "bc", "random")
+GRADIENTS = ("adjusted", "exact")
 
 
 def kernel_dtype(precision: str, n: int) -> torch.dtype:
@@ -108,6 +109,17 @@ class FitConfig:
     # full widening (1), a policy that stalls on the slope counts as supported (seed 3 of
     # two demos: 496 steps). ½: 116 and 215 steps (benchmarks/results/trust.md).
     support_widening: float = 0.5
+    # The action gradient (``objective.policy_pull``): "exact" is the model's own (Eq. 45);
+    # "adjusted" removes the part of each row's action–value covariance that the
+    # candidates' state offsets explain (NOPG-D only: noise-free mountain car demos then
+    # stop teaching a brake, benchmarks/results/trust_adjusted.md). None: adjusted for
+    # NOPG-D, exact for NOPG-S.
+    gradient: str | None = None
+
+    @property
+    def adjusted(self) -> bool:
+        """Whether the fit follows the state-adjusted gradient (``gradient``)."""
+        return self.variant == "d" if self.gradient is None else self.gradient == "adjusted"
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -121,6 +133,10 @@ class FitConfig:
             raise NopgError(f"gamma must be in [0, 1), not {self.gamma}")
         if self.init not in INITS:
             raise NopgError(f"init must be one of {', '.join(INITS)}")
+        if self.gradient is not None and self.gradient not in GRADIENTS:
+            raise NopgError(f"gradient must be one of {', '.join(GRADIENTS)}")
+        if self.gradient == "adjusted" and self.variant != "d":
+            raise NopgError("the adjusted gradient is NOPG-D's; NOPG-S follows the exact one")
         if not 0.0 <= self.pessimism <= 1.0:
             raise NopgError(f"pessimism must be in [0, 1], not {self.pessimism}")
         if self.restarts < 1:
@@ -387,6 +403,7 @@ def prepare(
         torch.as_tensor(h_a, dtype=DTYPE),
         gamma,
         support,
+        torch.as_tensor(S / h_s, dtype=DTYPE) if cfg.adjusted else None,
     )
     return Prepared(
         model=model,

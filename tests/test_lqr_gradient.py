@@ -38,7 +38,7 @@ def test_nopg_d_gradient_points_like_the_true_one(tmp_path, seed):
     # The thesis' estimator (Eq. 34's model): the pessimistic one adds the pull back into the
     # data's support, which on these data is dominated by their edge (a trajectory whose
     # gain diverged makes V_halt −3552 against q ≈ −1), and so no longer estimates this.
-    cfg = FitConfig(k=5, mc_mu0=1, pessimism=0.0)
+    cfg = FitConfig(k=5, mc_mu0=1, pessimism=0.0, gradient="exact")
     prep = prepare(demos, task, cfg, np.random.default_rng(seed))
     assert prep.gamma == 0.9
     gains = torch.tensor(np.diag(K_BEHAVIOUR).copy(), requires_grad=True)

@@ -63,6 +63,9 @@ class Model:
     # (n,) what ``to`` subtracted from each next state's log ψ: the support measure is a
     # density, not a ratio within a row, and adds it back.
     next_shift: Tensor | None = None
+    # (n, dS) the samples' states in state-bandwidth units, for NOPG-D's state-adjusted
+    # gradient (``policy_pull``); None: the model's exact gradient.
+    states: Tensor | None = None
 
     @property
     def pessimistic(self) -> bool:
@@ -112,6 +115,7 @@ class Model:
             gamma=self.gamma,
             support=None if self.support is None else self.support.to(device, dtype),
             next_shift=None if next_shift is None else next_shift.to(device, torch.float64),
+            states=None if self.states is None else f(self.states),
         )
 
     @property
@@ -128,8 +132,11 @@ def build_model(
     h_a: Tensor,
     gamma: float,
     support: Support | None = None,
+    states: Tensor | None = None,
 ) -> Model:
-    """actions: (n, dA) the a_j; neighbourhoods of the n next states and of N0 μ₀ draws."""
+    """actions: (n, dA) the a_j; neighbourhoods of the n next states and of N0 μ₀ draws;
+    states: (n, dS) the samples' states over their bandwidths, for the state-adjusted
+    gradient (None: the exact one)."""
     return Model(
         actions=actions,
         rewards=rewards,
@@ -142,6 +149,7 @@ def build_model(
         h_a=h_a,
         gamma=gamma,
         support=support,
+        states=states,
     )
 
 
@@ -254,6 +262,12 @@ def deterministic_rows(
     return torch.softmax(logits, dim=1), pos
 
 
+# Added to each row's covariance of the candidates' states (in state-bandwidth units) before
+# it is inverted: rows whose candidates share a state (one demonstration's repeats, a
+# terminal's neighbours) would otherwise be singular.
+STATE_RIDGE = 0.05
+
+
 def policy_pull(
     P: sp.csr_matrix,
     q: np.ndarray,
@@ -261,6 +275,7 @@ def policy_pull(
     actions: np.ndarray,
     h_a: np.ndarray,
     gamma: float,
+    states: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float, np.ndarray]:
     """NOPG-D's P̂ term γ μ̄ᵀP̂q̄: its gradient with respect to each π(s′ᵢ), (n, dA), in
     closed form from one product with P̂, its value and P̂q (n,).
@@ -271,16 +286,56 @@ def policy_pull(
     over the n·k entries per term. A covariance does not change when q and a are shifted
     (rows sum to 1, or are 0 for terminal transitions), so both are centred first to keep
     float32 from cancelling large values.
+
+    ``states`` (n, dS), the candidates' sᵢ in state-bandwidth units, asks for the
+    state-adjusted gradient instead: Cov(q, a) − Cov(q, s) (Cov(s, s) + ρI)⁻¹ Cov(s, a)
+    under each row, ρ = ``STATE_RIDGE`` — the action's covariance with q once what the
+    candidates' state offsets explain linearly is removed (the action coefficient of a
+    local-linear fit of q on s and a, times the action's residual variance). A row's
+    candidates lie up to a state bandwidth apart, and a demonstrator's action depends on
+    the state (push when slow, coast when fast enough), so the exact gradient credits the
+    action with what the state did: two noise-free mountain car demonstrations teach a
+    brake on the last climb, where the coasting samples are the faster ones.
     P: (n, n) P̂; q, mu: (n,); actions: (n, dA) the aⱼ; h_a: (dA,).
     """
     dA = actions.shape[1]
     qc = (q - q.mean())[:, None]
     ac = actions - actions.mean(axis=0)
-    X = np.concatenate([q[:, None], qc, ac, qc * ac], axis=1).astype(P.dtype)
-    PX = P @ X  # (n, 2 + 2 dA)
-    cov = PX[:, 2 + dA :] - PX[:, 1:2] * PX[:, 2 : 2 + dA]
+    parts = [q[:, None], qc, ac, qc * ac]
+    if states is not None:
+        sc = states - states.mean(axis=0)
+        dS = sc.shape[1]
+        pairs = [(a, b) for a in range(dS) for b in range(a, dS)]
+        ss = np.stack([sc[:, a] * sc[:, b] for a, b in pairs], axis=1)
+        sa = (ac[:, :, None] * sc[:, None, :]).reshape(len(sc), dA * dS)
+        parts += [sc, qc * sc, ss, sa]
+    PX = P @ np.concatenate(parts, axis=1).astype(P.dtype)  # (n, 2 + 2 dA [+ states'])
+    Eq, Ea = PX[:, 1:2], PX[:, 2 : 2 + dA]
+    cov = PX[:, 2 + dA : 2 + 2 * dA] - Eq * Ea
     pq = PX[:, 0].astype(np.float64)
+    if states is not None:
+        cov = cov.astype(np.float64) - _state_part(PX[:, 2 + 2 * dA :], Eq, Ea, dA, dS, pairs)
     return gamma * mu[:, None] * cov / (h_a * h_a), gamma * float(mu @ pq), pq
+
+
+def _state_part(
+    E: np.ndarray, Eq: np.ndarray, Ea: np.ndarray, dA: int, dS: int, pairs: list
+) -> np.ndarray:
+    """Cov(q, s) (Cov(s, s) + ρI)⁻¹ Cov(s, a) per row, (n, dA), from the row means E of
+    [s, q∘s, s∘s (pairs), a∘s] and of q (Eq, (n, 1)) and a (Ea, (n, dA))."""
+    E = E.astype(np.float64)
+    Eq, Ea = Eq.astype(np.float64), Ea.astype(np.float64)
+    n = len(E)
+    Es, Eqs = E[:, :dS], E[:, dS : 2 * dS]
+    Ess, Esa = E[:, 2 * dS : 2 * dS + len(pairs)], E[:, 2 * dS + len(pairs) :]
+    cov_qs = Eqs - Eq * Es  # (n, dS)
+    cov_ss = np.empty((n, dS, dS))
+    for t, (a, b) in enumerate(pairs):
+        cov_ss[:, a, b] = cov_ss[:, b, a] = Ess[:, t] - Es[:, a] * Es[:, b]
+    cov_ss += STATE_RIDGE * np.eye(dS)
+    cov_as = Esa.reshape(n, dA, dS) - Ea[:, :, None] * Es[:, None, :]
+    w = np.linalg.solve(cov_ss, cov_qs[:, :, None])[:, :, 0]  # (n, dS)
+    return np.einsum("nds,ns->nd", cov_as, w)
 
 
 def stochastic_pull(

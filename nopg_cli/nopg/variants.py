@@ -92,9 +92,11 @@ class Deterministic:
         # The rows carry no graph: the gradient enters through the policy's actions, as a
         # term whose value is 0 and whose gradient with respect to π(s′ᵢ) is the pull.
         mu_kept = mu if keep is None else mu * keep  # the P̂ term's weight, (1 − λᵢ)μᵢ
+        states = None if model.states is None else model.states.cpu().numpy()
         pull, value, pq = policy_pull(
-            P, q, mu_kept, model.actions.cpu().numpy(), model.h_a.cpu().numpy(), model.gamma
-        )
+            P, q, mu_kept, model.actions.cpu().numpy(), model.h_a.cpu().numpy(), model.gamma,
+            states,
+        )  # fmt: skip
         if keep is not None and leak is not None and model.support is not None:
             lam_grad = leak.grad.squeeze(1).cpu().numpy()
             halt = model.support.halt_value

@@ -1,0 +1,108 @@
+"""NOPG-D's state-adjusted action gradient (``objective.policy_pull`` with ``states``): the
+action–value covariance under each row with the part the candidates' states explain removed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from nopg_cli.errors import NopgError
+from nopg_cli.fit import FitConfig
+from nopg_cli.nopg.objective import STATE_RIDGE, policy_pull
+from nopg_cli.nopg.solve import transition_matrix
+
+
+def random_rows(rng: np.random.Generator, n: int, k: int):
+    cols = np.stack([rng.choice(n, size=k, replace=False) for _ in range(n)])
+    vals = rng.uniform(size=(n, k))
+    vals /= vals.sum(axis=1, keepdims=True)
+    vals[0] = 0.0  # a terminal row
+    return transition_matrix(vals, cols, n)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10**6), d_s=st.integers(1, 4), d_a=st.integers(1, 2))
+def test_adjusted_pull_is_each_rows_partial_covariance(seed, d_s, d_a):
+    """Against a dense per-row reference: Cov(q, a) − Cov(q, s)(Cov(s, s) + ρI)⁻¹Cov(s, a)."""
+    rng = np.random.default_rng(seed)
+    n = 30
+    P = random_rows(rng, n, 6)
+    q, mu = rng.normal(size=n) * 5 - 40, rng.uniform(size=n)
+    A, S = rng.normal(size=(n, d_a)) + 3, rng.normal(size=(n, d_s)) * 2
+    h_a, gamma = rng.uniform(0.2, 1, size=d_a), 0.9
+    pull, value, pq = policy_pull(P, q, mu, A, h_a, gamma, states=S)
+    exact, value0, pq0 = policy_pull(P, q, mu, A, h_a, gamma)
+    assert value == value0 and np.array_equal(pq, pq0)  # the value is the model's either way
+    W = P.toarray()
+    for i in range(n):
+        w = W[i]
+        if w.sum() == 0:
+            assert np.all(pull[i] == 0)
+            continue
+
+        def cov(x, y, w=w):
+            return (w[:, None] * (x - w @ x)).T @ (y - w @ y)
+
+        partial = cov(q[:, None], A) - cov(q[:, None], S) @ np.linalg.solve(
+            cov(S, S) + STATE_RIDGE * np.eye(d_s), cov(S, A)
+        )
+        np.testing.assert_allclose(pull[i], gamma * mu[i] * partial[0] / h_a**2, rtol=1e-8,
+                                   atol=1e-10)  # fmt: skip
+
+
+def one_row(q, A, S):
+    """P̂ with one row spreading evenly over n candidates (and n − 1 terminal rows)."""
+    n = len(q)
+    vals = np.zeros((n, n))
+    vals[0] = 1.0 / n
+    P = transition_matrix(vals, np.tile(np.arange(n), (n, 1)), n)
+    return policy_pull(P, q, np.ones(n), A, np.ones(A.shape[1]), 1.0, states=S)[0][0], policy_pull(
+        P, q, np.ones(n), A, np.ones(A.shape[1]), 1.0
+    )[0][0]
+
+
+def test_an_action_that_only_follows_the_state_gets_no_credit():
+    """The demonstrator coasts when fast: within a row, the faster candidates coast and are
+    worth more. The exact gradient says 'push less'; the adjusted one sees no action effect."""
+    rng = np.random.default_rng(0)
+    v = rng.uniform(-2, 2, size=40)  # speed offsets, in state bandwidths (variance ≈ 1.3)
+    A = (v < 0).astype(float)[:, None]  # push (1) when slow, coast (0) when fast
+    q = 10.0 * v  # the value follows the state alone
+    adjusted, exact = one_row(q, A, v[:, None])
+    assert exact[0] < -1.0  # credits coasting with the speed's value
+    assert abs(adjusted[0]) < 0.1 * abs(exact[0])  # what remains is the ridge's shrinkage
+
+
+def test_an_action_unrelated_to_the_state_keeps_its_credit():
+    rng = np.random.default_rng(1)
+    v = rng.uniform(-1, 1, size=400)
+    A = rng.uniform(-1, 1, size=(400, 1))
+    q = 3.0 * A[:, 0] + 0.1 * rng.normal(size=400)
+    adjusted, exact = one_row(q, A, v[:, None])
+    assert exact[0] > 0.5 and adjusted[0] == pytest.approx(exact[0], rel=0.05)
+
+
+def test_the_gradient_option_and_its_default():
+    assert FitConfig().adjusted and not FitConfig(variant="s").adjusted
+    assert not FitConfig(gradient="exact").adjusted
+    with pytest.raises(NopgError, match="NOPG-D's"):
+        FitConfig(variant="s", gradient="adjusted")
+    with pytest.raises(NopgError, match="gradient must be one of"):
+        FitConfig(gradient="steepest")
+
+
+def test_fit_records_the_gradient_it_followed_and_refuses_a_bad_pair(tmp_path, cli):
+    from nopg_cli.policy import load_policy
+
+    demo = tmp_path / "pend.npz"
+    r = cli("record", "pendulum", "--source", "grid", "--grid", "6x6x2", "--out", demo)
+    assert r.exit_code == 0, r.output
+    for args, expected in (((), None), (("--gradient", "exact"), "exact")):
+        out = tmp_path / f"p{len(args)}.pt"
+        r = cli("fit", demo, "--iterations", "2", "--out", out, "--quiet", *args)
+        assert r.exit_code == 0, r.output
+        assert load_policy(out).metadata.config["gradient"] == expected
+    r = cli("fit", demo, "--variant", "s", "--gradient", "adjusted", "--out", tmp_path / "s.pt")
+    assert r.exit_code == 2 and "NOPG-D's" in r.stderr and not (tmp_path / "s.pt").exists()
