@@ -106,3 +106,18 @@ def test_fit_records_the_gradient_it_followed_and_refuses_a_bad_pair(tmp_path, c
         assert load_policy(out).metadata.config["gradient"] == expected
     r = cli("fit", demo, "--variant", "s", "--gradient", "adjusted", "--out", tmp_path / "s.pt")
     assert r.exit_code == 2 and "NOPG-D's" in r.stderr and not (tmp_path / "s.pt").exists()
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10**6), d=st.integers(1, 6))
+def test_the_stacked_cholesky_solve_matches_numpy(seed, d):
+    from nopg_cli.nopg.objective import spd_solve
+
+    rng = np.random.default_rng(seed)
+    M = rng.normal(size=(50, d, d))
+    A = M @ M.transpose(0, 2, 1) + STATE_RIDGE * np.eye(d)
+    b = rng.normal(size=(50, d))
+    x = spd_solve({(i, j): A[:, i, j] for i in range(d) for j in range(i + 1)},
+                  [b[:, i] for i in range(d)])  # fmt: skip
+    np.testing.assert_allclose(np.stack(x, 1), np.linalg.solve(A, b[:, :, None])[:, :, 0],
+                               rtol=1e-7, atol=1e-9)  # fmt: skip
