@@ -58,6 +58,7 @@ def measure(
     seed: int = 0,
     pessimism: float = 1.0,
     solver: str = "auto",
+    gradient: str | None = None,
 ) -> dict[str, Any]:
     """Time ``prepare`` and ``updates`` fit-loop updates on n random pendulum transitions."""
     import numpy as np
@@ -77,8 +78,9 @@ def measure(
     # One-step transitions without mirror images: the model holds n transitions, so the
     # table is update time against model size (``whole_fit`` times the default fit).
     cfg = FitConfig(
-        seed=seed, variant=variant, pessimism=pessimism, solver=solver, mirror=False, model_step=1
-    )
+        seed=seed, variant=variant, pessimism=pessimism, solver=solver, mirror=False,
+        model_step=1, gradient=gradient,
+    )  # fmt: skip
     t0 = time.perf_counter()
     prep = prepare(demos, task, cfg, np.random.default_rng(seed))
     prepare_s = time.perf_counter() - t0
@@ -142,13 +144,19 @@ def plot(measured: list[dict[str, Any]], path: Path, label: str) -> None:
 
 
 def run_child(
-    n: int, updates: int, threads: int | None, variant: str, pessimism: float = 1.0
+    n: int,
+    updates: int,
+    threads: int | None,
+    variant: str,
+    pessimism: float = 1.0,
+    gradient: str | None = None,
 ) -> dict[str, Any]:
     """``measure(n)`` in a fresh interpreter, so that ``ru_maxrss`` is that n's alone."""
     root = Path(__file__).resolve().parents[1]
     cmd = [sys.executable, "-m", "benchmarks.speed", "--child", str(n), "--updates", str(updates)]
     cmd += ["--variant", variant, "--pessimism", str(pessimism)]
     cmd += ["--threads", str(threads)] if threads else []
+    cmd += ["--gradient", gradient] if gradient else []
     out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"n={n} failed:\n{out.stderr[-2000:]}")
@@ -166,20 +174,26 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--pessimism", type=float, default=1.0, help="FitConfig.pessimism (0: Eq. 34's model)"
     )
+    p.add_argument(
+        "--gradient", choices=("adjusted", "exact"), default=None, help="FitConfig.gradient"
+    )
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     updates = args.updates or (10 if args.quick else 30)
     if args.child is not None:
-        r = measure(args.child, updates, args.threads, args.variant, pessimism=args.pessimism)
+        r = measure(args.child, updates, args.threads, args.variant, pessimism=args.pessimism,
+                    gradient=args.gradient)  # fmt: skip
         print(json.dumps(r))
         return
 
-    label = f"NOPG-{args.variant.upper()}" + (
-        "" if args.pessimism == 1.0 else f", pessimism {args.pessimism:g}"
+    label = (
+        f"NOPG-{args.variant.upper()}"
+        + ("" if args.pessimism == 1.0 else f", pessimism {args.pessimism:g}")
+        + (f", {args.gradient} gradient" if args.gradient else "")
     )
     rows, measured = [], []
     for n in args.sizes or (QUICK_N if args.quick else FULL_N):
-        r = run_child(n, updates, args.threads, args.variant, args.pessimism)
+        r = run_child(n, updates, args.threads, args.variant, args.pessimism, args.gradient)
         print(f"n={n}: {r}", file=sys.stderr)
         measured.append(r)
         rows.append([fmt.format(r[key]) for _, key, fmt in COLUMNS])
