@@ -121,3 +121,12 @@ def test_the_stacked_cholesky_solve_matches_numpy(seed, d):
                   [b[:, i] for i in range(d)])  # fmt: skip
     np.testing.assert_allclose(np.stack(x, 1), np.linalg.solve(A, b[:, :, None])[:, :, 0],
                                rtol=1e-7, atol=1e-9)  # fmt: skip
+
+
+def test_a_pivot_rounded_below_zero_gives_a_finite_solution_not_nan():
+    from nopg_cli.nopg.objective import spd_solve
+
+    A = {(0, 0): np.array([1.0, -1e-9]), (1, 0): np.array([0.5, 0.0]), (1, 1): np.array([1.0, 1.0])}
+    x = spd_solve(A, [np.ones(2), np.ones(2)], floor=1e-4)
+    assert all(np.all(np.isfinite(v)) for v in x)
+    np.testing.assert_allclose([x[0][0], x[1][0]], np.linalg.solve([[1, 0.5], [0.5, 1]], [1, 1]))

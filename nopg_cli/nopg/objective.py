@@ -287,7 +287,7 @@ def policy_pull(
     (rows sum to 1, or are 0 for terminal transitions), so both are centred first to keep
     float32 from cancelling large values.
 
-    ``states`` (n, dS), the candidates' sᵢ in state-bandwidth units, asks for the
+    ``states`` (n, dS), the samples' sⱼ in state-bandwidth units, asks for the
     state-adjusted gradient instead: Cov(q, a) − Cov(q, s) (Cov(s, s) + ρI)⁻¹ Cov(s, a)
     under each row, ρ = ``STATE_RIDGE`` — the action's covariance with q once what the
     candidates' state offsets explain linearly is removed (the action coefficient of a
@@ -330,7 +330,9 @@ def _state_part(
     cov_ss: dict[tuple[int, int], np.ndarray] = {}
     for t, (a, b) in enumerate(pairs):
         cov_ss[b, a] = Ess[:, t] - Es[:, a] * Es[:, b] + (STATE_RIDGE if a == b else 0.0)
-    w = spd_solve(cov_ss, [Eqs[:, i] - eq * Es[:, i] for i in range(dS)])
+    # The true matrices are ≥ ρI; float32 row means of squares far from 0 can round a pivot
+    # below that, so pivots are floored at ρ/1000 rather than risk a NaN gradient.
+    w = spd_solve(cov_ss, [Eqs[:, i] - eq * Es[:, i] for i in range(dS)], STATE_RIDGE / 1000)
     out = np.zeros((len(E), dA))
     for d in range(dA):
         for i in range(dS):
@@ -338,16 +340,19 @@ def _state_part(
     return out
 
 
-def spd_solve(A: dict[tuple[int, int], np.ndarray], b: list[np.ndarray]) -> list[np.ndarray]:
+def spd_solve(
+    A: dict[tuple[int, int], np.ndarray], b: list[np.ndarray], floor: float = 0.0
+) -> list[np.ndarray]:
     """x with A x = b in every row of a stack of small symmetric positive definite systems,
     by Cholesky with one vector operation per entry: A[i, j] (i ≥ j) and b[i] are (n,)
-    arrays, the lower triangle of n d × d matrices and their right-hand sides. For d ≤ 8 it
-    is 5–10× faster than ``np.linalg.solve`` on an (n, d, d) stack (per-matrix overhead)."""
+    arrays, the lower triangle of n d × d matrices and their right-hand sides; each pivot is
+    kept ≥ ``floor``. For d ≤ 8 it is 5–10× faster than ``np.linalg.solve`` on an (n, d, d)
+    stack (per-matrix overhead)."""
     d = len(b)
     L: dict[tuple[int, int], np.ndarray] = {}
     for j in range(d):
         s = A[j, j] - sum((L[j, k] * L[j, k] for k in range(j)), np.zeros_like(b[0]))
-        L[j, j] = np.sqrt(s)
+        L[j, j] = np.sqrt(np.maximum(s, floor))
         for i in range(j + 1, d):
             t = A[i, j] - sum((L[i, k] * L[j, k] for k in range(j)), np.zeros_like(b[0]))
             L[i, j] = t / L[j, j]
