@@ -80,10 +80,11 @@ def completed(
                 i = refs.pop(ref)
                 yield i, _result(functools.partial(ray.get, ref), cells[i])
     finally:
-        for ref in refs:  # after a failure: the cells not yet done
-            ray.cancel(ref)
         if started:
-            ray.shutdown()
+            ray.shutdown()  # ends a failed run's other cells with the local Ray
+        else:
+            for ref in refs:  # a cluster's Ray outlives this run: cancel what is left
+                ray.cancel(ref)
 
 
 def _result(get: Callable[[], Any], cell: Any) -> Any:

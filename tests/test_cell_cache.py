@@ -105,15 +105,6 @@ def test_a_failed_cell_stops_the_run_names_the_cell_and_keeps_the_finished_ones(
     assert cache.get(keys[0]) == {"x": 0}  # finished before the failure: kept
 
 
-def test_a_failed_cell_on_ray_names_the_cell(tmp_path, monkeypatch):
-    monkeypatch.delenv("RAY_ADDRESS", raising=False)
-    cells = ['{"x": 1}', '{"x"', '{"x": 3}']
-    keys = [CellCache.key("json", x) for x in cells]
-    with pytest.raises(ValueError, match="Expecting") as failed:
-        list(run_cached(json.loads, cells, keys, CellCache(tmp_path), jobs=1, backend="ray"))
-    assert "in the benchmark cell '{\"x\"'" in failed.value.__notes__
-
-
 def test_numpy_values_keep_their_type_and_other_objects_are_refused(tmp_path):
     cache = CellCache(tmp_path)
     cache.put("a", {"works": np.bool_(True), "n": np.int64(3), "r": np.float32(0.5)})
@@ -189,3 +180,13 @@ def test_peer_keys_follow_the_code_each_method_runs(tmp_path, monkeypatch):
     monkeypatch.setattr(peers, "_version", lambda package: "9.9")
     nopg6, bc6, _ = peers.cell_keys(cells)
     assert nopg6 != nopg5 and bc6 != bc5
+
+
+def test_a_failed_cell_on_ray_names_the_cell(tmp_path, monkeypatch):
+    """Last in this file: a pool forked after a failed Ray run once lost its worker (CI)."""
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    cells = ['{"x": 1}', '{"x"', '{"x": 3}']
+    keys = [CellCache.key("json", x) for x in cells]
+    with pytest.raises(ValueError, match="Expecting") as failed:
+        list(run_cached(json.loads, cells, keys, CellCache(tmp_path), jobs=1, backend="ray"))
+    assert "in the benchmark cell '{\"x\"'" in failed.value.__notes__

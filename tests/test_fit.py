@@ -437,7 +437,11 @@ def test_pessimistic_fit_does_not_stall_where_eq34_does():
     demos = record(task, "script", 3, noise=task.noise_std, episodes=2)
     results = {}
     for beta in (1.0, 0.0):
-        pf, _ = run_fit(demos, task, FitConfig(seed=3, pessimism=beta), progress=False)
+        # Eq. 34 is the thesis' model with its exact gradient: the state-adjusted one (the
+        # default) un-stalls this seed even without the pessimism.
+        grad = None if beta else "exact"
+        cfg = FitConfig(seed=3, pessimism=beta, gradient=grad)
+        pf, _ = run_fit(demos, task, cfg, progress=False)
         results[beta] = build_eval_data(pf, task, episodes=10, seed=0)
     assert all(e.success for e in results[1.0].episodes)
     stalled = results[0.0]

@@ -25,10 +25,13 @@ from nopg_cli.tasks import get_task
 
 @pytest.fixture(scope="module")
 def mc_guide_policy(tmp_path_factory):
-    """One scripted mountaincar demonstration, a short fit: a policy that fails somewhere."""
+    """One scripted mountaincar demonstration, a short fit: a policy that fails somewhere
+    (with the exact gradient: the default's policy on these data stays on its support in
+    the headless drives, which then test nothing)."""
     task = get_task("mountaincar")
     demos = headless.in_memory(task, "script", 0, 0.25, episodes=1)
-    pf, _ = run_fit(demos, task, FitConfig(iterations=20, seed=0), progress=False)
+    cfg = FitConfig(iterations=20, seed=0, gradient="exact")
+    pf, _ = run_fit(demos, task, cfg, progress=False)
     path = save_policy(tmp_path_factory.mktemp("guide") / "p.pt", pf)
     return path, load_policy(path), task
 
@@ -253,7 +256,10 @@ def test_refit_continues_from_the_previous_policy(tmp_path, cli):
     assert "refit of p.pt (continued from its weights)" in r.output
     again = load_policy(out)
     assert again.metadata.selection["starts_tried"]["previous"] >= pf.metadata.j_hat - 1e-6
-    assert again.metadata.j_hat >= pf.metadata.j_hat - 1e-6
+    # Within the Krylov solve's 1e-4 relative tolerance: from its own optimum the adjusted
+    # gradient (not Ĵ's own) need not climb, and the same weights re-solved from another
+    # warm start read 1e-6 apart (CI: −81.93913 against −81.93903).
+    assert again.metadata.j_hat >= pf.metadata.j_hat - 1e-4 * abs(pf.metadata.j_hat)
     assert pf.metadata.j_hat > -99  # data that can rank policies: the test means something
 
 
