@@ -54,7 +54,9 @@ QUICK_CASES = (Case("mountaincar", "script", 2, None), Case("mountaincar", "scri
 # name → FitConfig overrides; the first is the CLI's default.
 SETTINGS: dict[str, dict] = {
     "default (pessimism 1)": {},
-    "Eq. 34 (pessimism 0)": {"pessimism": 0.0},
+    # The thesis' model and gradient: since the state-adjusted gradient became the default,
+    # pessimism 0 alone is no longer Eq. 34's fit.
+    "Eq. 34 (pessimism 0)": {"pessimism": 0.0, "gradient": "exact"},
     # The default's action gradient before the state adjustment (``FitConfig.gradient``).
     "exact gradient": {"gradient": "exact"},
     "pessimism 1, rival Eq. 34 fit": {"rival": True},

@@ -58,9 +58,8 @@ def one_row(q, A, S):
     vals = np.zeros((n, n))
     vals[0] = 1.0 / n
     P = transition_matrix(vals, np.tile(np.arange(n), (n, 1)), n)
-    return policy_pull(P, q, np.ones(n), A, np.ones(A.shape[1]), 1.0, states=S)[0][0], policy_pull(
-        P, q, np.ones(n), A, np.ones(A.shape[1]), 1.0
-    )[0][0]
+    args = (P, q, np.ones(n), A, np.ones(A.shape[1]), 1.0)
+    return policy_pull(*args, states=S)[0][0], policy_pull(*args)[0][0]
 
 
 def test_an_action_that_only_follows_the_state_gets_no_credit():
@@ -93,7 +92,7 @@ def test_the_gradient_option_and_its_default():
         FitConfig(gradient="steepest")
 
 
-def test_fit_records_the_gradient_it_followed_and_refuses_a_bad_pair(tmp_path, cli):
+def test_fit_stores_the_gradient_option_and_refuses_a_bad_pair(tmp_path, cli):
     from nopg_cli.policy import load_policy
 
     demo = tmp_path / "pend.npz"
