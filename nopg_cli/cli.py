@@ -692,8 +692,8 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
     default=None,
     help="NOPG-D's action gradient: the model's exact one (the thesis' Eq. 45), or adjusted "
     "for what the neighbouring samples' state offsets explain (demonstrators act by state, "
-    "so the exact one can credit an action with the state's effect)  [default: adjusted "
-    "for NOPG-D, exact for NOPG-S]",
+    "so the exact one can credit an action with the state's effect)  [default: NOPG-D "
+    "adjusts where the state explains a fifth of the demonstrated actions, NOPG-S exact]",
 )
 @click.option(
     "--refit",
@@ -812,7 +812,9 @@ def _fit_summary(out: Path, m: PolicyMetadata) -> str:
     return (
         f"wrote {out}: NOPG-{m.variant.upper()} on {what}, "
         f"J_hat {m.j_hat:.4g}, k {m.k}, h_s {_fmt(m.h_s)}, "
-        f"h_a {_fmt(m.h_a)} (widened x{_fmt(m.action_widening)}), {supported}"
+        f"h_a {_fmt(m.h_a)} (widened x{_fmt(m.action_widening)}), "
+        + (f"{m.gradient} gradient, " if m.gradient is not None else "")
+        + supported
         + (f" (pessimism {sp.pessimism:g})" if sp is not None else "")
     )
 

@@ -22,7 +22,15 @@ from nopg_cli.mirror import mirrored
 from nopg_cli.model_step import coarsen, task_step
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_actions
 from nopg_cli.nopg.neighbours import state_neighbours
-from nopg_cli.nopg.objective import Evaluation, Model, build_model, evaluate, row_bound
+from nopg_cli.nopg.objective import (
+    ADJUST_SHARE,
+    Evaluation,
+    Model,
+    build_model,
+    evaluate,
+    row_bound,
+    state_explained_share,
+)
 from nopg_cli.nopg.solve import DIRECT_MAX_N, SOLVERS, SolverConfig, make_solver
 from nopg_cli.nopg.sparse import Selection, choose_k, mean_kl_per_k
 from nopg_cli.nopg.support import (
@@ -112,14 +120,9 @@ class FitConfig:
     # The action gradient (``objective.policy_pull``): "exact" is the model's own (Eq. 45);
     # "adjusted" removes the part of each row's action–value covariance that the
     # candidates' state offsets explain (NOPG-D only: noise-free mountain car demos then
-    # stop teaching a brake, benchmarks/results/trust_adjusted.md). None: adjusted for
-    # NOPG-D, exact for NOPG-S.
+    # stop teaching a brake, benchmarks/results/trust_adjusted.md). None: NOPG-D adjusts
+    # where the data's actions follow their state (``gradient_for``), NOPG-S is exact.
     gradient: str | None = None
-
-    @property
-    def adjusted(self) -> bool:
-        """Whether the fit follows the state-adjusted gradient (``gradient``)."""
-        return self.variant == "d" if self.gradient is None else self.gradient == "adjusted"
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -259,6 +262,20 @@ class Prepared:
     model_step: int = 1
     step_gamma: float = 0.99  # the task's per-step discount (eval's discounted return)
     mirrored: bool = False  # ``data`` hold the demos' mirror images too
+    gradient: str = "exact"  # the action gradient the fit follows (``gradient_for``)
+    state_share: np.ndarray | None = None  # (dA,) ``objective.state_explained_share``
+
+
+def gradient_for(cfg: FitConfig, share: np.ndarray) -> str:
+    """The action gradient a fit follows: ``cfg.gradient`` where given; by default NOPG-D's
+    is adjusted where the state explains at least ``ADJUST_SHARE`` of some action
+    dimension (a demonstrator's actions follow the state; random or grid data's do not,
+    and there the adjustment has nothing to remove), NOPG-S's exact.
+    share: (dA,) ``objective.state_explained_share`` of the model's data."""
+    if cfg.gradient is not None:
+        return cfg.gradient
+    adjust = cfg.variant == "d" and float(np.max(share)) >= ADJUST_SHARE
+    return "adjusted" if adjust else "exact"
 
 
 def _check_reach(h: np.ndarray, x: np.ndarray, what: str, demos: Demos) -> None:
@@ -383,10 +400,12 @@ def prepare(
     mu0_nb = state_neighbours(S, mu0, h_s, cfg.candidates, DTYPE)
     af = _per_dim(cfg.action_factor, A.shape[1], "--action-factor")
     widening = np.ones(A.shape[1])
+    At = torch.as_tensor(A, dtype=DTYPE)
+    share = state_explained_share(next_nb.log_psi, At[next_nb.idx], At).numpy()
+    gradient = gradient_for(cfg, share)
     if af is not None:
         h_a = h_a * af
     elif ha_over is None:
-        At = torch.as_tensor(A, dtype=DTYPE)
         widening = action_widening(next_nb.log_psi, At[next_nb.idx], h_a, low, high, rng, cfg.rho)
         h_a = h_a * widening
     if cfg.support_bandwidth is None:
@@ -403,7 +422,7 @@ def prepare(
         torch.as_tensor(h_a, dtype=DTYPE),
         gamma,
         support,
-        torch.as_tensor(S / h_s, dtype=DTYPE) if cfg.adjusted else None,
+        torch.as_tensor(S / h_s, dtype=DTYPE) if gradient == "adjusted" else None,
     )
     return Prepared(
         model=model,
@@ -420,6 +439,8 @@ def prepare(
         model_step=step,
         step_gamma=step_gamma,
         mirrored=with_images,
+        gradient=gradient,
+        state_share=share,
     )
 
 
@@ -1005,6 +1026,8 @@ def _metadata(demos, task, cfg, prep, k, state, j_hat, low, high) -> PolicyMetad
         h_s=prep.h_s.tolist(),
         h_a=prep.h_a.tolist(),
         action_widening=prep.widening.tolist(),
+        gradient=prep.gradient,
+        state_share=None if prep.state_share is None else prep.state_share.tolist(),
         k=k,
         kernel_dtype=str(kernel_dtype(cfg.precision, prep.data.n)).removeprefix("torch."),
         candidates=prep.model.next_nb.k,

@@ -59,6 +59,10 @@ class PolicyMetadata:
     h_s: list[float] = field(default_factory=list)
     h_a: list[float] = field(default_factory=list)
     action_widening: list[float] = field(default_factory=list)
+    # The action gradient followed, "adjusted" or "exact" (None: a file from before it was
+    # chosen per fit), and the share of the actions the state explains that chose it.
+    gradient: str | None = None
+    state_share: list[float] | None = None
     k: int | None = None  # entries per row of P̂ at the end of the fit
     kernel_dtype: str | None = None
     candidates: int | None = None  # state-kernel neighbours per next state
@@ -201,6 +205,8 @@ CHECKS: dict[str, Callable[[Any], bool]] = {
     "h_s": _numbers,
     "h_a": _numbers,
     "action_widening": _numbers,
+    "gradient": _maybe(lambda x: x in ("adjusted", "exact")),
+    "state_share": _maybe(_numbers),
     "k": _maybe(_count),
     "kernel_dtype": _maybe(_text),
     "candidates": _maybe(_count),

@@ -5,12 +5,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nopg_cli.errors import NopgError
-from nopg_cli.fit import FitConfig
-from nopg_cli.nopg.objective import STATE_RIDGE, policy_pull
+from nopg_cli.fit import FitConfig, gradient_for
+from nopg_cli.nopg.objective import (
+    ADJUST_SHARE,
+    STATE_RIDGE,
+    policy_pull,
+    state_explained_share,
+)
 from nopg_cli.nopg.solve import transition_matrix
 
 
@@ -84,27 +90,83 @@ def test_an_action_unrelated_to_the_state_keeps_its_credit():
 
 
 def test_the_gradient_option_and_its_default():
-    assert FitConfig().adjusted and not FitConfig(variant="s").adjusted
-    assert not FitConfig(gradient="exact").adjusted
+    follows, random = np.array([0.5]), np.array([0.01, 0.05])
+    assert gradient_for(FitConfig(), follows) == "adjusted"
+    assert gradient_for(FitConfig(), random) == "exact"
+    assert gradient_for(FitConfig(variant="s"), follows) == "exact"
+    assert gradient_for(FitConfig(gradient="adjusted"), random) == "adjusted"
+    assert gradient_for(FitConfig(gradient="exact"), follows) == "exact"
+    assert gradient_for(FitConfig(), np.array([0.0, ADJUST_SHARE])) == "adjusted"  # any dim
     with pytest.raises(NopgError, match="NOPG-D's"):
         FitConfig(variant="s", gradient="adjusted")
     with pytest.raises(NopgError, match="gradient must be one of"):
         FitConfig(gradient="steepest")
 
 
-def test_fit_stores_the_gradient_option_and_refuses_a_bad_pair(tmp_path, cli):
+def neighbourhoods(states: np.ndarray, k: int):
+    """Each state's k nearest states (itself included) with unit-bandwidth log-kernels."""
+    from nopg_cli.nopg.neighbours import state_neighbours
+
+    nb = state_neighbours(states, states, np.ones(states.shape[1]), k)
+    return nb.log_psi, nb.idx
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10**6), k=st.integers(2, 40), d_a=st.integers(1, 2))
+def test_the_state_share_tells_actions_that_follow_the_state_from_random_ones(seed, k, d_a):
+    """Independent actions: ≈ 0 however few candidates a row has (the chance correction);
+    actions that are a smooth function of the state: most of their variance explained."""
+    rng = np.random.default_rng(seed)
+    states = rng.uniform(-10, 10, size=(600, 2))
+    log_psi, idx = neighbourhoods(states, k)
+    noise = torch.as_tensor(rng.uniform(-1, 1, size=(600, d_a)))
+    follows = torch.as_tensor(np.sin(states[:, :1] / 3.0).repeat(d_a, axis=1))
+    independent = state_explained_share(log_psi, noise[idx], noise)
+    explained = state_explained_share(log_psi, follows[idx], follows)
+    assert independent.shape == (d_a,) and torch.all(independent < ADJUST_SHARE / 2)
+    assert torch.all(explained > 0.8)
+
+
+def test_the_state_share_of_constant_actions_is_zero():
+    log_psi, idx = neighbourhoods(np.arange(20.0)[:, None], 5)
+    same = torch.ones(20, 1)
+    assert state_explained_share(log_psi, same[idx], same).tolist() == [0.0]
+
+
+def test_fit_stores_the_gradient_it_followed_and_refuses_a_bad_pair(tmp_path, cli):
+    """A grid's actions do not follow the state: the default fit follows the exact
+    gradient there, and says so; ``--gradient adjusted`` is followed as asked."""
     from nopg_cli.policy import load_policy
 
     demo = tmp_path / "pend.npz"
     r = cli("record", "pendulum", "--source", "grid", "--grid", "6x6x2", "--out", demo)
     assert r.exit_code == 0, r.output
-    for args, expected in (((), None), (("--gradient", "exact"), "exact")):
+    cases = [((), None, "exact"), (("--gradient", "adjusted"), "adjusted", "adjusted")]
+    for args, given_, followed in cases:
         out = tmp_path / f"p{len(args)}.pt"
-        r = cli("fit", demo, "--iterations", "2", "--out", out, "--quiet", *args)
+        r = cli("fit", demo, "--iterations", "2", "--out", out, *args)
         assert r.exit_code == 0, r.output
-        assert load_policy(out).metadata.config["gradient"] == expected
+        meta = load_policy(out).metadata
+        assert meta.config["gradient"] == given_ and meta.gradient == followed
+        assert f"{followed} gradient" in r.output
+        assert meta.state_share is not None and meta.state_share[0] < ADJUST_SHARE
     r = cli("fit", demo, "--variant", "s", "--gradient", "adjusted", "--out", tmp_path / "s.pt")
     assert r.exit_code == 2 and "NOPG-D's" in r.stderr and not (tmp_path / "s.pt").exists()
+
+
+def test_a_demonstrators_actions_get_the_adjusted_gradient_by_default(tmp_path, cli):
+    """The scripted mountain car demonstrator acts by state (push when slow, coast when
+    fast enough): the default fit adjusts there."""
+    from nopg_cli.policy import load_policy
+
+    demo = tmp_path / "mc.npz"
+    args = ("--source", "script", "--episodes", "2", "--seed", "0", "--noise", "0")
+    assert cli("record", "mountaincar", *args, "--out", demo).exit_code == 0
+    out = tmp_path / "mc.pt"
+    r = cli("fit", demo, "--iterations", "0", "--out", out)
+    assert r.exit_code == 0, r.output
+    meta = load_policy(out).metadata
+    assert meta.gradient == "adjusted" and meta.state_share[0] > ADJUST_SHARE
 
 
 @settings(max_examples=30, deadline=None)

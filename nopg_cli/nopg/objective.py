@@ -262,6 +262,35 @@ def deterministic_rows(
     return torch.softmax(logits, dim=1), pos
 
 
+def state_explained_share(log_psi: Tensor, nbr_actions: Tensor, actions: Tensor) -> Tensor:
+    """How much of the data's action variance the state kernel explains, beyond chance, (dA,).
+
+    1 − E_i[Var_{ψᵢ}(a)] / (Var(a) E_i[1 − Σⱼ wᵢⱼ²]) with wᵢ row i's normalised state
+    weights: under actions drawn independently of the state a row's weighted variance is
+    Var(a)(1 − Σⱼ wᵢⱼ²) in expectation, so the share is ≈ 0 (or below) there however few
+    candidates a row has, and 1 where the behaviour is a function of the state. It decides
+    whether the state-adjusted gradient has anything to remove (``ADJUST_SHARE``).
+    log_psi: (m, K) the candidates' state log-kernels; nbr_actions: (m, K, dA) their
+    actions; actions: (n, dA) all the data's actions.
+    """
+    w = torch.softmax(log_psi.to(torch.float64), dim=1)
+    a = nbr_actions.to(torch.float64)
+    mean = (w[..., None] * a).sum(1, keepdim=True)
+    local = (w[..., None] * (a - mean) ** 2).sum(1).mean(0)  # (dA,)
+    chance = actions.to(torch.float64).var(0, correction=0) * (1 - (w * w).sum(1)).mean()
+    # No spread to explain (one action, or one candidate per row): nothing to adjust for.
+    some = chance > 0
+    return torch.where(some, 1 - local / torch.where(some, chance, 1.0), 0.0)
+
+
+# The default NOPG-D fit adjusts its gradient where the state explains at least this share
+# of the actions: mountain car's scripted demos 0.35–0.63, random pendulum and cart-pole
+# 3·10³ samples ≤ 0.06, the uniform grids below 0, random cart-pole 10³ 0.12–0.48 (its
+# overlapping k-step windows share actions with their neighbours in time); where the
+# actions do not follow the state the adjustment only adds noise (Table 1's 200 samples:
+# −948 against −498, benchmarks/results/trust_adjusted.md).
+ADJUST_SHARE = 0.2
+
 # Added to each row's covariance of the candidates' states (in state-bandwidth units) before
 # it is inverted: rows whose candidates share a state (one demonstration's repeats, a
 # terminal's neighbours) would otherwise be singular.
