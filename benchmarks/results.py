@@ -67,6 +67,10 @@ SECTIONS = (
     ("peers_5seeds_partial", "30. Peers on 5 seeds, the first two cases (built with the cache)"),
     ("trust_adjusted", "31. Trust, adopted: the state-adjusted action gradient (NOPG-D)"),
     ("trust_adjusted_pendulum_10k", "32. Trust, the adjusted gradient on pendulum 10⁴ (10 seeds)"),
+    (
+        "trust_gated",
+        "33. Trust, adopted: the adjusted gradient only where the actions follow the state",
+    ),
 )
 
 
