@@ -71,6 +71,10 @@ SECTIONS = (
         "trust_gated",
         "33. Trust, adopted: the adjusted gradient only where the actions follow the state",
     ),
+    (
+        "trust_support_widening_gated",
+        "34. Trust, a candidate not adopted: the full support widening with the gated gradient",
+    ),
 )
 
 
