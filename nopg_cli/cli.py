@@ -687,6 +687,15 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
     "before widening]",
 )
 @click.option(
+    "--support-widening",
+    type=FiniteFloat(0.0, 1.0),
+    default=0.5,
+    show_default=True,
+    help="The support measure's action bandwidth is CV's times the gradient's widening to "
+    "this power (0: CV's own, 1: the gradient's, which trusts actions further from the "
+    "demonstrated ones; ignored with --support-bandwidth).",
+)
+@click.option(
     "--gradient",
     type=click.Choice(["adjusted", "exact"]),
     default=None,

@@ -142,6 +142,8 @@ class FitConfig:
             raise NopgError("the adjusted gradient is NOPG-D's; NOPG-S follows the exact one")
         if not 0.0 <= self.pessimism <= 1.0:
             raise NopgError(f"pessimism must be in [0, 1], not {self.pessimism}")
+        if not 0.0 <= self.support_widening <= 1.0:
+            raise NopgError(f"support-widening must be in [0, 1], not {self.support_widening}")
         if self.restarts < 1:
             raise NopgError("restarts must be ≥ 1")
         if self.k is not None and self.k < 1:

@@ -223,7 +223,7 @@ NUMBERISH = (
 FIT_OPTIONS = [
     "--lr", "--gamma", "--kl-delta", "--seed", "--k", "--candidates", "--pessimism",
     "--state-bandwidth", "--action-bandwidth", "--state-factor", "--action-factor",
-    "--support-bandwidth", "--iterations",
+    "--support-bandwidth", "--support-widening", "--iterations",
 ]  # fmt: skip
 
 

@@ -227,3 +227,30 @@ def test_row_blocks_do_not_change_the_evaluation(variant, precision, monkeypatch
     assert any(float(g.abs().max()) > 0 for g in g_one)
     for a, b in zip(g_blocks, g_one, strict=True):
         torch.testing.assert_close(a, b, rtol=100 * tol, atol=tol * float(b.abs().max()))
+
+
+def test_support_widening_moves_the_support_kernel_between_cvs_and_the_gradients(tmp_path, cli):
+    """``fit --support-widening p``: the support measure's action bandwidth is CV's times
+    the gradient's widening to the power p (noisy scripted demos widen, so p matters);
+    outside [0, 1] it is refused with nothing written."""
+    from nopg_cli.policy import load_policy
+
+    demo = tmp_path / "mc.npz"
+    args = ("--source", "script", "--episodes", "2", "--seed", "0")
+    assert cli("record", "mountaincar", *args, "--out", demo).exit_code == 0
+    h = {}
+    for p in ("0", "0.5", "1"):
+        out = tmp_path / f"w{p}.pt"
+        r = cli("fit", demo, "--iterations", "0", "--support-widening", p, "--out", out)
+        assert r.exit_code == 0, r.output
+        meta = load_policy(out).metadata
+        assert meta.config["support_widening"] == float(p)
+        assert meta.support is not None
+        h[p], h_a, widening = meta.support.h[0], meta.h_a[0], meta.action_widening[0]
+    assert widening > 1.5  # noisy demos: the gradient's kernel is widened
+    assert h["1"] == pytest.approx(h_a)  # the gradient's own
+    assert h["0"] == pytest.approx(h_a / widening)  # CV's (after the keyboard floor)
+    assert h["0.5"] == pytest.approx(h_a / math.sqrt(widening))
+    r = cli("fit", demo, "--support-widening", "2", "--out", tmp_path / "bad.pt")
+    assert r.exit_code == 2 and "--support-widening" in r.stderr
+    assert not (tmp_path / "bad.pt").exists()
