@@ -693,7 +693,8 @@ def _floats(value: str | None) -> tuple[float, ...] | None:
     show_default=True,
     help="The support measure's action bandwidth is CV's times the gradient's widening to "
     "this power (0: CV's own, 1: the gradient's, which trusts actions further from the "
-    "demonstrated ones; ignored with --support-bandwidth).",
+    "demonstrated ones; ignored with --support-bandwidth, and a no-op with "
+    "--action-bandwidth or --action-factor, which replace the widening).",
 )
 @click.option(
     "--gradient",

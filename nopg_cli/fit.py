@@ -989,6 +989,7 @@ def bandwidth_sensitivity(
             action_bandwidth=tuple(float(x) for x in prep.h_a),
             action_factor=None,
             support_bandwidth=tuple(float(x) for x in prep.support.h),
+            gradient=prep.gradient,  # the fit's, not one re-decided from the scaled kernel
         )
         p = prepare(demos, task, alt, np.random.default_rng(cfg.seed), prep.mu0_states.numpy())
         up = Updater(p, net, alt)
