@@ -64,7 +64,7 @@ SECTIONS = (
         "trust_mc_support_narrow",
         "29. Trust, a dropped candidate: a support kernel half the keyboard floor",
     ),
-    ("peers_5seeds_partial", "30. Peers on 5 seeds, the first two cases (built with the cache)"),
+    ("peers_5seeds_partial", "30. Peers on 5 seeds, the first three cases (built with the cache)"),
     ("trust_adjusted", "31. Trust, adopted: the state-adjusted action gradient (NOPG-D)"),
     ("trust_adjusted_pendulum_10k", "32. Trust, the adjusted gradient on pendulum 10⁴ (10 seeds)"),
     (
