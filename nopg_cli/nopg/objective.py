@@ -284,7 +284,7 @@ def state_explained_share(log_psi: Tensor, nbr_actions: Tensor, actions: Tensor)
 
 
 # The default NOPG-D fit adjusts its gradient where the state explains at least this share
-# of the actions: mountain car's scripted demos 0.35–0.63, random pendulum and cart-pole
+# of the actions: mountain car's scripted demos 0.34–0.72, random pendulum and cart-pole
 # 3·10³ samples ≤ 0.06, the uniform grids below 0, random cart-pole 10³ 0.12–0.48 (its
 # overlapping k-step windows share actions with their neighbours in time); where the
 # actions do not follow the state the adjustment only adds noise (Table 1's 200 samples:
