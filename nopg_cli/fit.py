@@ -403,12 +403,13 @@ def prepare(
     af = _per_dim(cfg.action_factor, A.shape[1], "--action-factor")
     widening = np.ones(A.shape[1])
     At = torch.as_tensor(A, dtype=DTYPE)
-    share = state_explained_share(next_nb.log_psi, At[next_nb.idx], At).numpy()
+    nbr_actions = At[next_nb.idx]  # (n, K, dA): the share's and the widening's
+    share = state_explained_share(next_nb.log_psi, nbr_actions, At).numpy()
     gradient = gradient_for(cfg, share)
     if af is not None:
         h_a = h_a * af
     elif ha_over is None:
-        widening = action_widening(next_nb.log_psi, At[next_nb.idx], h_a, low, high, rng, cfg.rho)
+        widening = action_widening(next_nb.log_psi, nbr_actions, h_a, low, high, rng, cfg.rho)
         h_a = h_a * widening
     if cfg.support_bandwidth is None:
         h_support = h_support * widening**cfg.support_widening

@@ -532,7 +532,7 @@ def test_fit_options_default_to_fit_config():
     from dataclasses import fields
 
     from nopg_cli.cli import fit as fit_cmd
-    from nopg_cli.fit import INITS, PRECISIONS
+    from nopg_cli.fit import GRADIENTS, INITS, PRECISIONS
     from nopg_cli.nopg.solve import SOLVERS
 
     config = {f.name: f.default for f in fields(FitConfig)}
@@ -550,6 +550,7 @@ def test_fit_options_default_to_fit_config():
     choices = {p.name: tuple(p.type.choices) for p in fit_cmd.params if hasattr(p.type, "choices")}
     assert set(choices["solver"]) == set(SOLVERS) and set(choices["precision"]) == set(PRECISIONS)
     assert "init" not in choices or set(choices["init"]) == set(INITS)
+    assert set(choices["gradient"]) == set(GRADIENTS)
 
 
 def test_rival_fit_keeps_the_policy_the_pessimistic_model_rates_higher(tmp_path):
