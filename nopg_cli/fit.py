@@ -535,6 +535,7 @@ class Updater:
                 with_rows=rows,
                 with_support=support,
                 selection=self.selection,
+                eta_next=eta_next,
             )
 
     def backward(self, ev: Evaluation) -> bool:

@@ -254,12 +254,15 @@ def test_deterministic_fast_path_equals_top_k_of_full_rows(k):
     assert torch.isfinite(g).all()
 
 
-@pytest.mark.parametrize("variant", ["d", "s"])
+@pytest.mark.parametrize("variant", ["d", "s", "s-contracted"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("da", [1, 2])
 def test_closed_form_gradient_equals_autograd_through_rows(variant, dtype, da):
-    """Both variants' closed-form P̂ gradients (policy_pull, stochastic_pull) = autograd of
-    γ μ̄ᵀP̂(θ)q̄ through the top-k rows, with terminal rows, k < K and actions far from 0."""
+    """Both variants' closed-form P̂ gradients (policy_pull, stochastic_pull, and NOPG-S's
+    contracted_pull when the draws' noise is passed) = autograd of γ μ̄ᵀP̂(θ)q̄ through the
+    top-k rows, with terminal rows, k < K and actions far from 0."""
+    contracted = variant == "s-contracted"
+    variant = variant[0]
     S, A, R, S2, T, mu0 = tiny_data(n=40, da=da, seed=4)
     A = A + 30.0  # actions far from 0, as volts or torques are
     h_a = np.full(da, 0.5)
@@ -273,7 +276,9 @@ def test_closed_form_gradient_equals_autograd_through_rows(variant, dtype, da):
     eta_next = torch.randn((40, z, da), generator=gen, dtype=F64) if variant == "s" else None
     eta0 = torch.randn((3, z, da), generator=gen, dtype=F64) if variant == "s" else None
     k = 9
-    ev = evaluate(model, VARIANTS[variant], net.draws(next_s, eta_next), net.draws(mu0_s, eta0), k)
+    act_next, act0 = net.draws(next_s, eta_next), net.draws(mu0_s, eta0)
+    contract = eta_next if contracted else None
+    ev = evaluate(model, VARIANTS[variant], act_next, act0, k, eta_next=contract)
     fast = torch.autograd.grad(ev.surrogate, params)
     # Reference: the same surrogate with the rows in the autograd graph.
     vals, cols = reference_rows(model, net.draws(next_s, eta_next).to(dtype), k)
@@ -286,6 +291,36 @@ def test_closed_form_gradient_equals_autograd_through_rows(variant, dtype, da):
     for f, r in zip(fast, ref, strict=True):
         torch.testing.assert_close(f, r, rtol=tol, atol=tol * float(r.abs().max()))
     assert max(float(r.abs().max()) for r in ref) > 0
+
+
+@pytest.mark.parametrize("draws", ["one", "alike", "spread"])
+def test_contracted_pull_has_the_per_draw_gradient(draws):
+    """NOPG-S's pull contracted over the draws (``contracted_pull``) gives the per-draw
+    pull's θ-gradient also where Σ(η − η̄)² vanishes: one draw, or every draw alike."""
+    S, A, R, S2, T, mu0 = tiny_data(n=30, da=2, seed=7)
+    model = setup_model(S, A, R, S2, T, mu0, np.array([0.7, 0.9]), np.full(2, 0.5), 0.9, K=12)
+    net = make_policy("s", S, np.full(2, -2.0), np.full(2, 2.0), seed=3)
+    gen = torch.Generator().manual_seed(2)
+    z = 1 if draws == "one" else 4
+    eta = torch.randn((30, z, 2), generator=gen, dtype=F64)
+    if draws == "alike":
+        eta = eta[:, :1].expand(30, z, 2).contiguous()
+    eta0 = torch.randn((3, z, 2), generator=gen, dtype=F64)
+    next_s, mu0_s = torch.as_tensor(S2), torch.as_tensor(mu0)
+    params = list(net.parameters())
+
+    def grads(contracted):
+        ev = evaluate(
+            model, VARIANTS["s"], net.draws(next_s, eta), net.draws(mu0_s, eta0), 7,
+            eta_next=eta if contracted else None,
+        )  # fmt: skip
+        return ev.j_hat, torch.autograd.grad(ev.surrogate, params)
+
+    (j_ref, ref), (j_fast, fast) = grads(False), grads(True)
+    assert j_fast == j_ref  # the rows and the solve are the same either way
+    assert max(float(r.abs().max()) for r in ref) > 0
+    for f, r in zip(fast, ref, strict=True):
+        torch.testing.assert_close(f, r, rtol=1e-9, atol=1e-12 * float(r.abs().max()) + 1e-15)
 
 
 def test_iterative_solver_matches_direct():

@@ -89,10 +89,13 @@ def test_pessimistic_model_equals_dense_loop():
     assert 0.0 < ev.off_data < 1.0
 
 
-@pytest.mark.parametrize("variant", ["d", "s"])
+@pytest.mark.parametrize("variant", ["d", "s", "s-contracted"])
 @pytest.mark.parametrize("da", [1, 2])
 def test_pessimistic_gradient_matches_finite_differences(variant, da):
-    """The closed-form gradient (rows, leak and start terms) = central differences of Ĵ."""
+    """The closed-form gradient (rows, leak and start terms) = central differences of Ĵ;
+    for NOPG-S also with the pull contracted over the draws (``eta_next`` given)."""
+    contracted = variant == "s-contracted"
+    variant = variant[0]
     data, model, net = pessimistic_setup(variant, n=20, da=da, seed=2)
     S2, mu0 = torch.as_tensor(data[3]), torch.as_tensor(data[5])
     n = len(S2)
@@ -107,7 +110,10 @@ def test_pessimistic_gradient_matches_finite_differences(variant, da):
                 model, VARIANTS[variant], net.draws(S2, eta), net.draws(mu0, eta0), n
             ).j_hat
 
-    ev = evaluate(model, VARIANTS[variant], net.draws(S2, eta), net.draws(mu0, eta0), n)
+    ev = evaluate(
+        model, VARIANTS[variant], net.draws(S2, eta), net.draws(mu0, eta0), n,
+        eta_next=eta if contracted else None,
+    )  # fmt: skip
     params = list(net.parameters())
     grads = torch.autograd.grad(ev.surrogate, params)
     rng = np.random.default_rng(0)
@@ -196,12 +202,16 @@ def test_halt_value_is_the_worst_outcome():
 
 
 @pytest.mark.parametrize("precision", [(torch.float64, 20, 1e-12), (torch.float32, 7, 1e-5)])
-@pytest.mark.parametrize("variant", ["d", "s"])
+@pytest.mark.parametrize("variant", ["d", "s", "s-contracted"])
 def test_row_blocks_do_not_change_the_evaluation(variant, precision, monkeypatch):
-    """The rows, leak and NOPG-S pull computed in blocks of a few rows (as n = 10⁴ runs) give
-    the one-block result: values, q, μ and the policy gradient; also in float32 (rows
-    shifted by their largest log ψ, ``next_shift``) with k < K kept entries."""
+    """The rows, leak and NOPG-S pull (per draw, or contracted over the draws) computed in
+    blocks of a few rows (as n = 10⁴ runs) give the one-block result: values, q, μ and the
+    policy gradient; also in float32 (rows shifted by their largest log ψ, ``next_shift``)
+    with k < K kept entries."""
     from nopg_cli.nopg import objective
+
+    contracted = variant == "s-contracted"
+    variant = variant[0]
 
     dtype, k, tol = precision
     data, model, net = pessimistic_setup(variant, n=20, da=2, seed=4)
@@ -214,7 +224,10 @@ def test_row_blocks_do_not_change_the_evaluation(variant, precision, monkeypatch
     eta0 = torch.randn((len(mu0), z, 2), generator=gen, dtype=F64) if variant == "s" else None
 
     def run():
-        ev = evaluate(model, VARIANTS[variant], net.draws(S2, eta), net.draws(mu0, eta0), k)
+        ev = evaluate(
+            model, VARIANTS[variant], net.draws(S2, eta), net.draws(mu0, eta0), k,
+            eta_next=eta if contracted else None,
+        )  # fmt: skip
         return ev, torch.autograd.grad(ev.surrogate, list(net.parameters()))
 
     one, g_one = run()

@@ -4,10 +4,11 @@ Algorithm 1, lines 2–6. The gradient of Eq. 45 is that of the surrogate
 L(θ) = ε₀(θ)ᵀq̄ + γ μ̄ᵀP̂(θ)q̄  with q̄ and μ̄ held fixed: ∇L = (∂ε₀ᵀ)q + γ μᵀ(∂P̂)q, exactly
 Eq. 45. Each row of P̂ is a softmax (NOPG-D) or a mean of softmaxes (NOPG-S, one per action
 draw) over logits ℓᵢⱼ = log ψⱼ(s′ᵢ) − ½‖(aⱼ − a)/h‖², so the P̂ term's gradient with respect
-to each action a has a closed form (``policy_pull``, ``stochastic_pull``) and only the
-policy network is differentiated — no autograd graph over the n·k kept entries (NOPG-D at
-10⁵ rows: its surrogate and backward pass took 0.27 s of a 1.4 s update; the closed form
-takes one sparse product. NOPG-S at 3000 rows: 0.31 → 0.12 s per update).
+to each action a has a closed form (``policy_pull``, ``stochastic_pull`` or, given the
+draws' noise, ``contracted_pull``) and only the policy network is differentiated — no
+autograd graph over the n·k kept entries (NOPG-D at 10⁵ rows: its surrogate and backward
+pass took 0.27 s of a 1.4 s update; the closed form takes one sparse product. NOPG-S at
+3000 rows: 0.31 → 0.12 s per update).
 
 A pessimistic model (``Model.support``, ``nopg.support``) leaks λᵢ of row i to an
 absorbing state worth V_halt: P̂′ = diag(1 − λ)P̂, r′ = r + γλV_halt, and the surrogate
@@ -414,7 +415,8 @@ def stochastic_pull(
     (s_z·(c∘a)) − (s_z·c)(s_z·a): one product of the draws with [a, c, c∘a] per row.
     vals, pos: (n, k) P̂'s kept entries and their candidate positions; mass: (n,) Eᵢ, 0 for
     terminal rows; act_next: (n, Z, dA); qk: (n, k) q at the kept columns; mu: (n,). The
-    s_z are recomputed block by block (``row_blocks``): cheaper than keeping (n, Z, K).
+    s_z are recomputed block by block (``row_blocks``): cheaper than keeping (n, Z, K). The
+    fit passes the draws' noise and takes ``contracted_pull`` instead, which needs no pass.
     """
     n, Z, dA = act_next.shape
     nbr = model.nbr_actions_next  # (n, K, dA)
@@ -434,6 +436,84 @@ def stochastic_pull(
         g = Y[..., dA + 1 :] - Y[..., dA : dA + 1] * Y[..., :dA]  # Σ_j s c (a_j − ā_z)
         out[b] = model.gamma * weight[b] * g / (model.h_a * model.h_a)
     return out
+
+
+@dataclass(frozen=True)
+class DrawMoments:
+    """What NOPG-S's pull needs of the per-draw softmaxes, gathered by the rows' pass so
+    that no second pass over (n, Z, K) follows the solve (``contracted_pull``).
+
+    eps (n, K) the mean of the draws' softmaxes (the rows before truncation); moments
+    (n, 3 dA, K) Σ_z s_zj · [ā_z, η_z, η_z ā_z] (``draw_moments``); eta (n, Z, dA).
+    """
+
+    eps: Tensor
+    moments: Tensor
+    eta: Tensor
+
+
+def mean_actions(s: Tensor, nbr: Tensor) -> Tensor:
+    """Σⱼ s_zj aⱼ, (m, Z, dA): each draw's weighted mean of its candidates' actions.
+    s: (m, Z, K) weights; nbr: (m, K, dA). One elementwise sum over K per dimension."""
+    return torch.stack([(s * nbr[:, :, d].unsqueeze(1)).sum(2) for d in range(nbr.shape[2])], 2)
+
+
+def draw_moments(s: Tensor, centred: Tensor, eta: Tensor) -> Tensor:
+    """Σ_z s_zj · [ā_z, η_z, η_z ā_z] over the Z draws, (m, 3 dA, K).
+
+    s: (m, Z, K) the draws' softmaxes; centred: (m, K, dA) the candidates' actions less
+    their row mean (as ``stochastic_pull``: float32 keeps the differences); eta: (m, Z, dA)
+    the draws' noise. ā_z = Σ_j s_zj a_j is draw z's softmax mean action. At 10⁴ rows
+    (Z = 15, K = 128, dA = 1) an elementwise sum over K takes 7 ms against a ``bmm``'s 18,
+    and the product over the draws as (3 dA × Z)(Z × K) 12 ms against (K × Z)(Z × 3 dA)'s 51.
+    """
+    abar = mean_actions(s, centred)
+    w = torch.cat([abar, eta, eta * abar], dim=2)  # (m, Z, 3 dA)
+    return torch.bmm(w.transpose(1, 2), s)
+
+
+def contracted_pull(
+    model: Model,
+    vals: Tensor,
+    pos: Tensor,
+    mass: Tensor,
+    qk: Tensor,
+    mu: Tensor,
+    draws: DrawMoments,
+) -> Tensor:
+    """A per-draw pull p (n, Z, dA) with the θ-gradient of ``stochastic_pull``'s, from the
+    rows' ``DrawMoments`` alone.
+
+    The draws are reparameterised, a_z = m + η_z σ (``PolicyNet.draws``), so only
+    G₀ = Σ_z g_z and G₁ = Σ_z η_z g_z of the per-draw pulls g_z reach θ. With
+    cⱼ = qⱼ − (P̂q)ᵢ on the kept set (0 elsewhere), g_z ∝ Σⱼ s_zj cⱼ (aⱼ − ā_z), so
+    G₀ ∝ Σⱼ cⱼ (Z εⱼ aⱼ − Σ_z s_zj ā_z) and G₁ ∝ Σⱼ cⱼ (Σ_z η_z s_zj aⱼ − Σ_z η_z s_zj ā_z):
+    sums over K of the moments. p_z = α + β η_z with Zα + β Σ η = G₀ and α Σ η + β Σ η² = G₁
+    then has Σ_z p_z ∂a_z = G₀ ∂m + G₁ ∂σ, the exact gradient. Shapes as ``stochastic_pull``.
+    """
+    eta = draws.eta.to(vals.dtype)
+    n, Z, dA = eta.shape
+    nbr = model.nbr_actions_next
+    pq = (vals * qk).sum(1, keepdim=True)
+    c = torch.zeros(nbr.shape[:2], dtype=vals.dtype, device=vals.device)
+    c.scatter_(1, pos, qk - pq)
+    cu = c.unsqueeze(2)  # (n, K, 1)
+    ac = nbr - nbr.mean(dim=1, keepdim=True)
+    m = draws.moments.transpose(1, 2)  # (n, K, 3 dA)
+    g0 = (cu * ((Z * draws.eps).unsqueeze(2) * ac - m[..., :dA])).sum(1)  # (n, dA)
+    g1 = (cu * (m[..., dA : 2 * dA] * ac - m[..., 2 * dA :])).sum(1)
+    live = mass > 0
+    scale = torch.where(live, 1.0 / (Z * mass.clamp_min(torch.finfo(mass.dtype).tiny)), 0.0)
+    weight = (model.gamma * mu * scale).unsqueeze(1) / (model.h_a * model.h_a)  # (n, dA)
+    g0, g1 = weight * g0, weight * g1
+    s1, s2 = eta.sum(1), (eta * eta).sum(1)
+    det = Z * s2 - s1 * s1  # Z Σ(η − η̄)²: 0 when every draw has the same η (or Z = 1) …
+    ok = det > 1e-6 * Z * s2.clamp_min(1.0)
+    safe = torch.where(ok, det, 1.0)
+    # … and then every a_z moves alike: p_z = G₀/Z has the gradient (G₁ = η G₀ there).
+    alpha = torch.where(ok, (s2 * g0 - s1 * g1) / safe, g0 / Z)
+    beta = torch.where(ok, (Z * g1 - s1 * g0) / safe, 0.0)
+    return alpha.unsqueeze(1) + beta.unsqueeze(1) * eta
 
 
 @dataclass(frozen=True)
@@ -484,23 +564,41 @@ def row_leak(model: Model, act_next: Tensor, grad: bool = True) -> Leak:
     log_psi, nbr = model.next_nb.log_psi, model.nbr_actions_next
     n, z, _ = act_next.shape
     live = (~model.terminal).to(act_next.dtype)
-    u = torch.empty((n, z), dtype=act_next.dtype, device=act_next.device)
+    u = torch.zeros((n, z), dtype=act_next.dtype, device=act_next.device)
     dlam = torch.zeros_like(act_next)
     for b in row_blocks(n, z * nbr.shape[1]):
         logits = action_logits(log_psi[b], nbr[b], act_next[b], sup.h)  # (m, Z, K)
-        log_d0 = torch.logsumexp(logits, dim=2)
-        log_d = log_d0
+        shift = None
         if model.next_shift is not None:  # back to the density the threshold was made with
-            log_d = log_d0 + model.next_shift[b].to(log_d0.dtype).unsqueeze(1)
+            shift = model.next_shift[b].to(logits.dtype).unsqueeze(1)
+        # log d ≥ its largest term, so a draw whose largest term clears log τ has u = 0 and
+        # no gradient: only the rows with another draw pay for the log-sum-exp (the max is
+        # one pass without exp). Where most rows need it, copying them out costs more.
+        top = logits.amax(dim=2)
+        low = torch.nonzero(((top if shift is None else top + shift) < sup.log_tau).any(1))
+        low = low.squeeze(1)
+        if not len(low):
+            continue
+        m = logits.shape[0]
+        if 2 * len(low) > m:
+            low = torch.arange(m, device=logits.device)
+            lg = logits
+        else:
+            lg = logits[low]
+        log_d0 = torch.logsumexp(lg, dim=2)
+        log_d = log_d0 if shift is None else log_d0 + shift[low]
         u_raw = (sup.log_tau - log_d) / sup.width
-        u[b] = u_raw.clamp(0.0, 1.0)
+        u[low + b.start] = u_raw.clamp(0.0, 1.0)
         if grad and sup.beta > 0:
-            ramp = (u_raw > 0) & (u_raw < 1)  # (m, Z)
+            ramp = (u_raw > 0) & (u_raw < 1)  # (r, Z)
             on = torch.nonzero(ramp.any(1)).squeeze(1)
             if len(on):
-                w = torch.exp(logits[on] - log_d0[on].unsqueeze(2))
-                rows_on = on + b.start
-                g = (torch.bmm(w, nbr[rows_on]) - act_next[rows_on]) / (sup.h * sup.h)
+                w = torch.exp(lg[on] - log_d0[on].unsqueeze(2))
+                rows_on = low[on] + b.start
+                # NOPG-S's (r, Z, K) weights: the elementwise sum (``mean_actions``) is 2–3×
+                # a bmm's speed; NOPG-D's rows keep the bmm and so their results bit for bit.
+                wa = mean_actions(w, nbr[rows_on]) if z > 1 else torch.bmm(w, nbr[rows_on])
+                g = (wa - act_next[rows_on]) / (sup.h * sup.h)
                 ramp_on = ramp[on].to(g.dtype).unsqueeze(2)  # g: ∂log d/∂a
                 tail = (live[rows_on] / z)[:, None, None]
                 dlam[rows_on] = -(sup.beta / sup.width) * ramp_on * g * tail
@@ -517,6 +615,7 @@ def evaluate(
     with_rows: bool = False,
     with_support: bool = False,
     selection: Selection | None = None,
+    eta_next: Tensor | None = None,
 ) -> Evaluation:
     """Algorithm 1 lines 2–6 for the current policy's action draws.
 
@@ -526,7 +625,10 @@ def evaluate(
     preconditioner carry over between updates; None: a fresh default one); with_rows:
     also return the full (n, K) rows, needed only when k* is (re)checked (NOPG-D: an extra
     pass); with_support: also return ``off_data`` when the model is not pessimistic;
-    selection: the fit's ``sparse.Selection``, carried between updates like the solver.
+    selection: the fit's ``sparse.Selection``, carried between updates like the solver;
+    eta_next: (n, Z, dA) the noise of NOPG-S's reparameterised draws, act_next = m + η σ
+    (``PolicyNet.draws``): given, the rows' pass gathers what the pull needs and no second
+    pass over (n, Z, K) follows the solve (``contracted_pull``; the same gradient).
 
     A pessimistic model (``model.support.beta`` > 0) solves with P̂′ = diag(1 − λ)P̂ and
     r′ = r + γλV_halt, and its surrogate adds, per row, −γμᵢ((P̂q)ᵢ − V_halt) ∂λᵢ/∂a to
@@ -538,7 +640,8 @@ def evaluate(
     # The policy computes in float64; a float32 model takes its actions cast (differentiably).
     act_next, act_mu0 = act_next.to(model.dtype), act_mu0.to(model.dtype)
     with torch.no_grad():  # both variants' P̂ terms get their gradients in closed form
-        rows = variant.rows(model, act_next, k, with_rows, selection)
+        eta = eta_next if variant.stochastic and act_next.requires_grad else None
+        rows = variant.rows(model, act_next, k, with_rows, selection, eta)
         measure = model.support is not None and (model.pessimistic or with_support)
         lk = row_leak(model, act_next, grad=act_next.requires_grad) if measure else None
     eps0, halt0, u0 = initial_terms(model, act_mu0)

@@ -15,9 +15,12 @@ from torch import Tensor
 
 from nopg_cli.errors import NopgError
 from nopg_cli.nopg.objective import (
+    DrawMoments,
     Leak,
     Model,
+    contracted_pull,
     deterministic_rows,
+    draw_moments,
     draw_softmax,
     policy_pull,
     row_blocks,
@@ -32,13 +35,14 @@ class Rows:
     """P̂'s kept entries for one policy, no graph: values (n, k), 0 at terminal rows; their
     positions among the K candidates (n, k); P̂'s CSR columns (n, k) int32; the full (n, K)
     rows when asked for (k* checks); and, for NOPG-S, the mass the kept entries had before
-    renormalising (n,)."""
+    renormalising (n,) and, when the pull is contracted, the draws' moments."""
 
     vals: Tensor
     pos: Tensor
     cols: Tensor
     full: Tensor | None
     mass: Tensor | None = None
+    draws: DrawMoments | None = None
 
 
 class Variant(Protocol):
@@ -46,10 +50,18 @@ class Variant(Protocol):
     stochastic: bool  # draws actions (Z per state, reparameterised) rather than one
 
     def rows(
-        self, model: Model, act_next: Tensor, k: int, full: bool, selection: Selection | None
+        self,
+        model: Model,
+        act_next: Tensor,
+        k: int,
+        full: bool,
+        selection: Selection | None,
+        eta: Tensor | None = None,
     ) -> Rows:
         """act_next: (n, Z, dA) action draws at the next states; selection: the fit's
-        top-k choice carried between updates (``sparse.Selection``), or None."""
+        top-k choice carried between updates (``sparse.Selection``), or None; eta: the
+        draws' noise (act_next = m + η σ) when their gradient is wanted, so that NOPG-S can
+        gather what its pull needs on this pass (``contracted_pull``); None: no such pass."""
         ...
 
     def p_term(
@@ -80,9 +92,7 @@ class Deterministic:
     name = "d"
     stochastic = False
 
-    def rows(
-        self, model: Model, act_next: Tensor, k: int, full: bool, selection: Selection | None
-    ) -> Rows:
+    def rows(self, model, act_next, k, full, selection, eta=None):
         all_rows = transition_rows(model, act_next) if full else None
         vals, pos = deterministic_rows(model, act_next, k, selection)
         vals.index_fill_(0, torch.nonzero(model.terminal).squeeze(1), 0.0)
@@ -112,19 +122,27 @@ class Stochastic:
     name = "s"
     stochastic = True
 
-    def rows(
-        self, model: Model, act_next: Tensor, k: int, full: bool, selection: Selection | None
-    ) -> Rows:
-        n, Z, _ = act_next.shape
+    def rows(self, model, act_next, k, full, selection, eta=None):
+        n, Z, dA = act_next.shape
         K = model.next_nb.k
         eps = torch.empty((n, K), dtype=act_next.dtype, device=act_next.device)
+        draws = None
+        if eta is not None:
+            eta = eta.to(act_next.dtype)
+            nbr = model.nbr_actions_next
+            centred = nbr - nbr.mean(dim=1, keepdim=True)
+            moments = torch.empty((n, 3 * dA, K), dtype=act_next.dtype, device=act_next.device)
+            draws = DrawMoments(eps=eps, moments=moments, eta=eta)
         for b in row_blocks(n, Z * K):  # ε = mean of the draws' softmaxes (Eq. 46)
-            eps[b] = draw_softmax(model, act_next, b).mean(1)
+            s = draw_softmax(model, act_next, b)
+            eps[b] = s.mean(1)
+            if draws is not None:
+                draws.moments[b] = draw_moments(s, centred[b], eta[b])
         terminal = torch.nonzero(model.terminal).squeeze(1)
         eps.index_fill_(0, terminal, 0.0)  # transition_rows
         vals, pos, mass = renormalised_top(eps, k, selection)
         vals.index_fill_(0, terminal, 0.0)
-        return Rows(vals, pos, _kept_columns(model, pos, k), eps if full else None, mass)
+        return Rows(vals, pos, _kept_columns(model, pos, k), eps if full else None, mass, draws)
 
     def p_term(self, model, rows, P, q, mu, keep, leak, act_next):
         vals, cols = rows.vals, rows.cols
@@ -137,7 +155,10 @@ class Stochastic:
             return value, None
         assert rows.mass is not None
         with torch.no_grad():
-            pull = stochastic_pull(model, vals, rows.pos, rows.mass, act_next, qk, mut)
+            if rows.draws is not None:
+                pull = contracted_pull(model, vals, rows.pos, rows.mass, qk, mut, rows.draws)
+            else:
+                pull = stochastic_pull(model, vals, rows.pos, rows.mass, act_next, qk, mut)
             if keep is not None and leak is not None and model.support is not None:
                 pq = (vals * qk).sum(1)
                 mu_t = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
