@@ -444,12 +444,14 @@ class DrawMoments:
     that no second pass over (n, Z, K) follows the solve (``contracted_pull``).
 
     eps (n, K) the mean of the draws' softmaxes (the rows before truncation); moments
-    (n, 3 dA, K) Σ_z s_zj · [ā_z, η_z, η_z ā_z] (``draw_moments``); eta (n, Z, dA).
+    (n, 3 dA, K) Σ_z s_zj · [ā_z, η_z, η_z ā_z] (``draw_moments``); eta (n, Z, dA);
+    centred (n, K, dA) the candidates' actions less their row mean.
     """
 
     eps: Tensor
     moments: Tensor
     eta: Tensor
+    centred: Tensor
 
 
 def mean_actions(s: Tensor, nbr: Tensor) -> Tensor:
@@ -458,18 +460,19 @@ def mean_actions(s: Tensor, nbr: Tensor) -> Tensor:
     return torch.stack([(s * nbr[:, :, d].unsqueeze(1)).sum(2) for d in range(nbr.shape[2])], 2)
 
 
-def draw_moments(s: Tensor, centred: Tensor, eta: Tensor) -> Tensor:
+def draw_moments(s: Tensor, centred: Tensor, eta: Tensor, out: Tensor | None = None) -> Tensor:
     """Σ_z s_zj · [ā_z, η_z, η_z ā_z] over the Z draws, (m, 3 dA, K).
 
     s: (m, Z, K) the draws' softmaxes; centred: (m, K, dA) the candidates' actions less
     their row mean (as ``stochastic_pull``: float32 keeps the differences); eta: (m, Z, dA)
-    the draws' noise. ā_z = Σ_j s_zj a_j is draw z's softmax mean action. At 10⁴ rows
+    the draws' noise; out: where to write, e.g. the rows' slice of the whole (n, 3 dA, K).
+    ā_z = Σ_j s_zj a_j is draw z's softmax mean action. At 10⁴ rows
     (Z = 15, K = 128, dA = 1) an elementwise sum over K takes 7 ms against a ``bmm``'s 18,
     and the product over the draws as (3 dA × Z)(Z × K) 12 ms against (K × Z)(Z × 3 dA)'s 51.
     """
     abar = mean_actions(s, centred)
     w = torch.cat([abar, eta, eta * abar], dim=2)  # (m, Z, 3 dA)
-    return torch.bmm(w.transpose(1, 2), s)
+    return torch.bmm(w.transpose(1, 2), s, out=out)
 
 
 def contracted_pull(
@@ -493,15 +496,21 @@ def contracted_pull(
     """
     eta = draws.eta.to(vals.dtype)
     n, Z, dA = eta.shape
-    nbr = model.nbr_actions_next
-    pq = (vals * qk).sum(1, keepdim=True)
-    c = torch.zeros(nbr.shape[:2], dtype=vals.dtype, device=vals.device)
-    c.scatter_(1, pos, qk - pq)
-    cu = c.unsqueeze(2)  # (n, K, 1)
-    ac = nbr - nbr.mean(dim=1, keepdim=True)
-    m = draws.moments.transpose(1, 2)  # (n, K, 3 dA)
-    g0 = (cu * ((Z * draws.eps).unsqueeze(2) * ac - m[..., :dA])).sum(1)  # (n, dA)
-    g1 = (cu * (m[..., dA : 2 * dA] * ac - m[..., 2 * dA :])).sum(1)
+    K = draws.eps.shape[1]
+    g0 = torch.empty((n, dA), dtype=vals.dtype, device=vals.device)
+    g1 = torch.empty_like(g0)
+    # In blocks of rows and one action dimension at a time on contiguous (m, K) slices:
+    # at 10⁵ rows whole (n, K) temporaries go to memory (and are fresh pages each update).
+    for b in row_blocks(n, K):
+        pq = (vals[b] * qk[b]).sum(1, keepdim=True)
+        c = torch.zeros((pq.shape[0], K), dtype=vals.dtype, device=vals.device)
+        c.scatter_(1, pos[b], qk[b] - pq)
+        weight_eps = Z * draws.eps[b]
+        mo, centred = draws.moments[b], draws.centred[b]
+        for d in range(dA):
+            a = centred[:, :, d]
+            g0[b, d] = (c * (weight_eps * a - mo[:, d])).sum(1)
+            g1[b, d] = (c * (mo[:, dA + d] * a - mo[:, 2 * dA + d])).sum(1)
     live = mass > 0
     scale = torch.where(live, 1.0 / (Z * mass.clamp_min(torch.finfo(mass.dtype).tiny)), 0.0)
     weight = (model.gamma * mu * scale).unsqueeze(1) / (model.h_a * model.h_a)  # (n, dA)

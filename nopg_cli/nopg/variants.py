@@ -132,12 +132,12 @@ class Stochastic:
             nbr = model.nbr_actions_next
             centred = nbr - nbr.mean(dim=1, keepdim=True)
             moments = torch.empty((n, 3 * dA, K), dtype=act_next.dtype, device=act_next.device)
-            draws = DrawMoments(eps=eps, moments=moments, eta=eta)
+            draws = DrawMoments(eps=eps, moments=moments, eta=eta, centred=centred)
         for b in row_blocks(n, Z * K):  # ε = mean of the draws' softmaxes (Eq. 46)
             s = draw_softmax(model, act_next, b)
             eps[b] = s.mean(1)
             if draws is not None:
-                draws.moments[b] = draw_moments(s, centred[b], eta[b])
+                draw_moments(s, centred[b], eta[b], out=draws.moments[b])
         terminal = torch.nonzero(model.terminal).squeeze(1)
         eps.index_fill_(0, terminal, 0.0)  # transition_rows
         vals, pos, mass = renormalised_top(eps, k, selection)
@@ -149,8 +149,9 @@ class Stochastic:
         mu_kept = mu if keep is None else mu * keep
         qt = torch.as_tensor(q, dtype=vals.dtype, device=vals.device)
         mut = torch.as_tensor(mu_kept, dtype=vals.dtype, device=vals.device)
-        qk = qt[cols.long()]
-        value = model.gamma * float((mut.unsqueeze(1) * vals * qk).sum())
+        qk = qt.index_select(0, cols.reshape(-1)).view(cols.shape)  # int32: no int64 copy
+        pq = (vals * qk).sum(1)  # (P̂q)ᵢ
+        value = model.gamma * float(mut @ pq)
         if not act_next.requires_grad:
             return value, None
         assert rows.mass is not None
@@ -160,7 +161,6 @@ class Stochastic:
             else:
                 pull = stochastic_pull(model, vals, rows.pos, rows.mass, act_next, qk, mut)
             if keep is not None and leak is not None and model.support is not None:
-                pq = (vals * qk).sum(1)
                 mu_t = torch.as_tensor(mu, dtype=vals.dtype, device=vals.device)
                 w = model.gamma * mu_t * (pq - model.support.halt_value)
                 pull = pull - w[:, None, None] * leak.grad
