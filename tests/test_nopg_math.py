@@ -293,18 +293,24 @@ def test_closed_form_gradient_equals_autograd_through_rows(variant, dtype, da):
     assert max(float(r.abs().max()) for r in ref) > 0
 
 
-@pytest.mark.parametrize("draws", ["one", "alike", "spread"])
+@pytest.mark.parametrize("draws", ["one", "alike", "spread", "close-float32"])
 def test_contracted_pull_has_the_per_draw_gradient(draws):
     """NOPG-S's pull contracted over the draws (``contracted_pull``) gives the per-draw
-    pull's θ-gradient also where Σ(η − η̄)² vanishes: one draw, or every draw alike."""
+    pull's θ-gradient, with a different action bandwidth per dimension, also where
+    Σ(η − η̄)² vanishes (one draw, every draw alike) or nearly does in float32 (two draws
+    7e-3 apart)."""
     S, A, R, S2, T, mu0 = tiny_data(n=30, da=2, seed=7)
-    model = setup_model(S, A, R, S2, T, mu0, np.array([0.7, 0.9]), np.full(2, 0.5), 0.9, K=12)
+    h_a = np.array([0.3, 1.7])
+    model = setup_model(S, A, R, S2, T, mu0, np.array([0.7, 0.9]), h_a, 0.9, K=12)
     net = make_policy("s", S, np.full(2, -2.0), np.full(2, 2.0), seed=3)
     gen = torch.Generator().manual_seed(2)
-    z = 1 if draws == "one" else 4
+    z = {"one": 1, "close-float32": 2}.get(draws, 4)
     eta = torch.randn((30, z, 2), generator=gen, dtype=F64)
     if draws == "alike":
         eta = eta[:, :1].expand(30, z, 2).contiguous()
+    if draws == "close-float32":
+        eta = eta[:, :1] + torch.tensor([0.0, 7e-3], dtype=F64)[None, :, None]
+        model = model.to(None, torch.float32)
     eta0 = torch.randn((3, z, 2), generator=gen, dtype=F64)
     next_s, mu0_s = torch.as_tensor(S2), torch.as_tensor(mu0)
     params = list(net.parameters())
@@ -319,8 +325,9 @@ def test_contracted_pull_has_the_per_draw_gradient(draws):
     (j_ref, ref), (j_fast, fast) = grads(False), grads(True)
     assert j_fast == j_ref  # the rows and the solve are the same either way
     assert max(float(r.abs().max()) for r in ref) > 0
+    tol = 1e-4 if draws == "close-float32" else 1e-9
     for f, r in zip(fast, ref, strict=True):
-        torch.testing.assert_close(f, r, rtol=1e-9, atol=1e-12 * float(r.abs().max()) + 1e-15)
+        torch.testing.assert_close(f, r, rtol=tol, atol=tol * float(r.abs().max()) + 1e-15)
 
 
 def test_iterative_solver_matches_direct():

@@ -242,6 +242,49 @@ def test_row_blocks_do_not_change_the_evaluation(variant, precision, monkeypatch
         torch.testing.assert_close(a, b, rtol=100 * tol, atol=tol * float(b.abs().max()))
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("variant", ["d", "s"])
+def test_leak_skips_only_rows_it_can_prove_supported(variant, dtype, monkeypatch):
+    """``row_leak`` takes the log-sum-exp only where some draw's largest term lies below
+    log τ; u, λ and ∂λ/∂a are what computing it for every row gives, with log τ inside the
+    rows' densities so that blocks of two rows skip, take one row or take both (float32:
+    with ``next_shift``)."""
+    from nopg_cli.nopg import objective
+    from nopg_cli.nopg.kernels import action_logits
+
+    data, model, net = pessimistic_setup(variant, n=40, da=2, seed=5)
+    model = model.to(None, dtype)
+    S2 = torch.as_tensor(data[3])
+    z = 4 if variant == "s" else 1
+    gen = torch.Generator().manual_seed(3)
+    eta = torch.randn((len(S2), z, 2), generator=gen, dtype=F64) if variant == "s" else None
+    act = net.draws(S2, eta).detach().to(dtype)
+    sup, nbr, K = model.support, model.nbr_actions_next, model.next_nb.k
+    logits = action_logits(model.next_nb.log_psi, nbr, act, sup.h)  # (n, Z, K)
+    shift = 0.0 if model.next_shift is None else model.next_shift.to(dtype).unsqueeze(1)
+    log_d = torch.logsumexp(logits, dim=2) + shift
+    tau = float(torch.quantile(log_d.min(1).values.double(), 0.4))
+    sup = replace(sup, log_tau=tau, width=3.0)
+    model = replace(model, support=sup)
+    # The reference: every row's log-sum-exp.
+    u_raw = (tau - log_d) / sup.width
+    live = (~model.terminal).to(dtype)
+    ramp = ((u_raw > 0) & (u_raw < 1)).to(dtype).unsqueeze(2)
+    g = (torch.bmm(torch.softmax(logits, dim=2), nbr) - act) / (sup.h * sup.h)
+    dlam = -(sup.beta / sup.width) * ramp * g * (live / z)[:, None, None]
+    lam = (sup.beta * u_raw.clamp(0.0, 1.0)).mean(1) * live
+    low = ((logits.amax(dim=2) + shift) < tau).any(1).reshape(-1, 2).sum(1)
+    assert {0, 1, 2} <= set(low.tolist())  # each branch of a two-row block is taken
+    assert 0 < int((u_raw > 0).sum()) and int(ramp.sum()) > 0
+
+    monkeypatch.setattr(objective, "CHUNK_ELEMENTS", 2 * z * K)  # blocks of two rows
+    lk = objective.row_leak(model, act, grad=True)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(lk.lam, lam, rtol=tol, atol=tol)
+    torch.testing.assert_close(lk.grad, dlam, rtol=tol, atol=tol * float(dlam.abs().max()))
+    assert float(dlam.abs().max()) > 0
+
+
 def test_support_widening_moves_the_support_kernel_between_cvs_and_the_gradients(tmp_path, cli):
     """``fit --support-widening p``: the support measure's action bandwidth is CV's times
     the gradient's widening to the power p (noisy scripted demos widen, so p matters);

@@ -443,9 +443,10 @@ class DrawMoments:
     """What NOPG-S's pull needs of the per-draw softmaxes, gathered by the rows' pass so
     that no second pass over (n, Z, K) follows the solve (``contracted_pull``).
 
-    eps (n, K) the mean of the draws' softmaxes (the rows before truncation); moments
-    (n, 3 dA, K) Σ_z s_zj · [ā_z, η_z, η_z ā_z] (``draw_moments``); eta (n, Z, dA);
-    centred (n, K, dA) the candidates' actions less their row mean.
+    eps (n, K) the mean of the draws' softmaxes (the rows before truncation, 0 at terminal
+    rows); moments (n, 3 dA, K) Σ_z s_zj · [ā_z, η_z, η_z ā_z] (``draw_moments``); eta
+    (n, Z, dA) as the policy drew them (float64); centred (n, K, dA) the candidates' actions
+    less their row mean.
     """
 
     eps: Tensor
@@ -483,28 +484,29 @@ def contracted_pull(
     qk: Tensor,
     mu: Tensor,
     draws: DrawMoments,
+    pq: Tensor,
 ) -> Tensor:
     """A per-draw pull p (n, Z, dA) with the θ-gradient of ``stochastic_pull``'s, from the
-    rows' ``DrawMoments`` alone.
+    rows' ``DrawMoments`` alone; pq (n,) is (P̂q)ᵢ.
 
     The draws are reparameterised, a_z = m + η_z σ (``PolicyNet.draws``), so only
     G₀ = Σ_z g_z and G₁ = Σ_z η_z g_z of the per-draw pulls g_z reach θ. With
     cⱼ = qⱼ − (P̂q)ᵢ on the kept set (0 elsewhere), g_z ∝ Σⱼ s_zj cⱼ (aⱼ − ā_z), so
     G₀ ∝ Σⱼ cⱼ (Z εⱼ aⱼ − Σ_z s_zj ā_z) and G₁ ∝ Σⱼ cⱼ (Σ_z η_z s_zj aⱼ − Σ_z η_z s_zj ā_z):
-    sums over K of the moments. p_z = α + β η_z with Zα + β Σ η = G₀ and α Σ η + β Σ η² = G₁
-    then has Σ_z p_z ∂a_z = G₀ ∂m + G₁ ∂σ, the exact gradient. Shapes as ``stochastic_pull``.
+    sums over K of the moments. p_z = G₀/Z + (G₁ − η̄G₀)(η_z − η̄)/Σ_z(η_z − η̄)² then has
+    Σ_z p_z = G₀ and Σ_z η_z p_z = G₁, so Σ_z p_z ∂a_z = G₀ ∂m + G₁ ∂σ: the exact
+    θ-gradient, though not the per-draw pulls themselves, and only for draws of that form.
+    Shapes as ``stochastic_pull``.
     """
-    eta = draws.eta.to(vals.dtype)
-    n, Z, dA = eta.shape
+    n, Z, dA = draws.eta.shape
     K = draws.eps.shape[1]
     g0 = torch.empty((n, dA), dtype=vals.dtype, device=vals.device)
     g1 = torch.empty_like(g0)
-    # In blocks of rows and one action dimension at a time on contiguous (m, K) slices:
-    # at 10⁵ rows whole (n, K) temporaries go to memory (and are fresh pages each update).
+    # In blocks of rows, one action dimension at a time: at 10⁵ rows whole (n, K)
+    # temporaries go to memory (and are fresh pages each update).
     for b in row_blocks(n, K):
-        pq = (vals[b] * qk[b]).sum(1, keepdim=True)
-        c = torch.zeros((pq.shape[0], K), dtype=vals.dtype, device=vals.device)
-        c.scatter_(1, pos[b], qk[b] - pq)
+        c = torch.zeros((len(pq[b]), K), dtype=vals.dtype, device=vals.device)
+        c.scatter_(1, pos[b], qk[b] - pq[b].unsqueeze(1))
         weight_eps = Z * draws.eps[b]
         mo, centred = draws.moments[b], draws.centred[b]
         for d in range(dA):
@@ -515,14 +517,18 @@ def contracted_pull(
     scale = torch.where(live, 1.0 / (Z * mass.clamp_min(torch.finfo(mass.dtype).tiny)), 0.0)
     weight = (model.gamma * mu * scale).unsqueeze(1) / (model.h_a * model.h_a)  # (n, dA)
     g0, g1 = weight * g0, weight * g1
-    s1, s2 = eta.sum(1), (eta * eta).sum(1)
-    det = Z * s2 - s1 * s1  # Z Σ(η − η̄)²: 0 when every draw has the same η (or Z = 1) …
-    ok = det > 1e-6 * Z * s2.clamp_min(1.0)
-    safe = torch.where(ok, det, 1.0)
-    # … and then every a_z moves alike: p_z = G₀/Z has the gradient (G₁ = η G₀ there).
-    alpha = torch.where(ok, (s2 * g0 - s1 * g1) / safe, g0 / Z)
-    beta = torch.where(ok, (Z * g1 - s1 * g0) / safe, 0.0)
-    return alpha.unsqueeze(1) + beta.unsqueeze(1) * eta
+    # The spread of the draws in float64 and centred: Z Σ η² − (Σ η)² in float32 loses it
+    # for draws close together (Z = 2, |η₁ − η₂| = 7e-3: 1e-3 relative error).
+    eta = draws.eta.to(torch.float64)
+    eta_bar = eta.mean(1)  # (n, dA)
+    dev = eta - eta_bar.unsqueeze(1)
+    spread = (dev * dev).sum(1)
+    # Where every draw has the same η (or Z = 1) every a_z moves alike, G₁ = η G₀, and
+    # p_z = G₀/Z alone has the gradient.
+    live_spread = spread > 0
+    inv = torch.where(live_spread, 1.0 / torch.where(live_spread, spread, 1.0), 0.0)
+    tilt = (g1 - eta_bar.to(g0.dtype) * g0) * inv.to(g0.dtype)  # (n, dA)
+    return (g0 / Z).unsqueeze(1) + tilt.unsqueeze(1) * dev.to(g0.dtype)
 
 
 @dataclass(frozen=True)
@@ -581,8 +587,9 @@ def row_leak(model: Model, act_next: Tensor, grad: bool = True) -> Leak:
         if model.next_shift is not None:  # back to the density the threshold was made with
             shift = model.next_shift[b].to(logits.dtype).unsqueeze(1)
         # log d ≥ its largest term, so a draw whose largest term clears log τ has u = 0 and
-        # no gradient: only the rows with another draw pay for the log-sum-exp (the max is
-        # one pass without exp). Where most rows need it, copying them out costs more.
+        # no gradient: only rows where some draw's largest term falls below log τ pay for
+        # the log-sum-exp (the max is one pass without exp). Where most rows of a block
+        # need it, copying them out costs more than computing it for all.
         top = logits.amax(dim=2)
         low = torch.nonzero(((top if shift is None else top + shift) < sup.log_tau).any(1))
         low = low.squeeze(1)
@@ -637,7 +644,8 @@ def evaluate(
     selection: the fit's ``sparse.Selection``, carried between updates like the solver;
     eta_next: (n, Z, dA) the noise of NOPG-S's reparameterised draws, act_next = m + η σ
     (``PolicyNet.draws``): given, the rows' pass gathers what the pull needs and no second
-    pass over (n, Z, K) follows the solve (``contracted_pull``; the same gradient).
+    pass over (n, Z, K) follows the solve (``contracted_pull``: the same θ-gradient, which
+    holds only if act_next was drawn with this η).
 
     A pessimistic model (``model.support.beta`` > 0) solves with P̂′ = diag(1 − λ)P̂ and
     r′ = r + γλV_halt, and its surrogate adds, per row, −γμᵢ((P̂q)ᵢ − V_halt) ∂λᵢ/∂a to

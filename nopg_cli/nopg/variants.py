@@ -117,7 +117,8 @@ class Deterministic:
 
 class Stochastic:
     """NOPG-S: Z action draws per next state; each row is the top k of the mean of the
-    draws' softmaxes, renormalised (Eq. 46), with ``stochastic_pull``'s closed form."""
+    draws' softmaxes, renormalised (Eq. 46), with ``contracted_pull``'s closed form when the
+    draws' noise is given and ``stochastic_pull``'s otherwise."""
 
     name = "s"
     stochastic = True
@@ -128,7 +129,6 @@ class Stochastic:
         eps = torch.empty((n, K), dtype=act_next.dtype, device=act_next.device)
         draws = None
         if eta is not None:
-            eta = eta.to(act_next.dtype)
             nbr = model.nbr_actions_next
             centred = nbr - nbr.mean(dim=1, keepdim=True)
             moments = torch.empty((n, 3 * dA, K), dtype=act_next.dtype, device=act_next.device)
@@ -137,7 +137,8 @@ class Stochastic:
             s = draw_softmax(model, act_next, b)
             eps[b] = s.mean(1)
             if draws is not None:
-                draw_moments(s, centred[b], eta[b], out=draws.moments[b])
+                eta_b = eta[b].to(s.dtype)
+                draw_moments(s, centred[b], eta_b, out=draws.moments[b])
         terminal = torch.nonzero(model.terminal).squeeze(1)
         eps.index_fill_(0, terminal, 0.0)  # transition_rows
         vals, pos, mass = renormalised_top(eps, k, selection)
@@ -157,7 +158,7 @@ class Stochastic:
         assert rows.mass is not None
         with torch.no_grad():
             if rows.draws is not None:
-                pull = contracted_pull(model, vals, rows.pos, rows.mass, qk, mut, rows.draws)
+                pull = contracted_pull(model, vals, rows.pos, rows.mass, qk, mut, rows.draws, pq)
             else:
                 pull = stochastic_pull(model, vals, rows.pos, rows.mass, act_next, qk, mut)
             if keep is not None and leak is not None and model.support is not None:
