@@ -478,7 +478,6 @@ def draw_moments(s: Tensor, centred: Tensor, eta: Tensor, out: Tensor | None = N
 
 def contracted_pull(
     model: Model,
-    vals: Tensor,
     pos: Tensor,
     mass: Tensor,
     qk: Tensor,
@@ -496,16 +495,16 @@ def contracted_pull(
     sums over K of the moments. p_z = G₀/Z + (G₁ − η̄G₀)(η_z − η̄)/Σ_z(η_z − η̄)² then has
     Σ_z p_z = G₀ and Σ_z η_z p_z = G₁, so Σ_z p_z ∂a_z = G₀ ∂m + G₁ ∂σ: the exact
     θ-gradient, though not the per-draw pulls themselves, and only for draws of that form.
-    Shapes as ``stochastic_pull``.
+    Shapes as ``stochastic_pull`` (without its vals: pq carries what they gave).
     """
     n, Z, dA = draws.eta.shape
     K = draws.eps.shape[1]
-    g0 = torch.empty((n, dA), dtype=vals.dtype, device=vals.device)
+    g0 = torch.empty((n, dA), dtype=qk.dtype, device=qk.device)
     g1 = torch.empty_like(g0)
     # In blocks of rows, one action dimension at a time: at 10⁵ rows whole (n, K)
     # temporaries go to memory (and are fresh pages each update).
     for b in row_blocks(n, K):
-        c = torch.zeros((len(pq[b]), K), dtype=vals.dtype, device=vals.device)
+        c = torch.zeros((len(pq[b]), K), dtype=qk.dtype, device=qk.device)
         c.scatter_(1, pos[b], qk[b] - pq[b].unsqueeze(1))
         weight_eps = Z * draws.eps[b]
         mo, centred = draws.moments[b], draws.centred[b]

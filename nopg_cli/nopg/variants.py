@@ -92,7 +92,15 @@ class Deterministic:
     name = "d"
     stochastic = False
 
-    def rows(self, model, act_next, k, full, selection, eta=None):
+    def rows(
+        self,
+        model: Model,
+        act_next: Tensor,
+        k: int,
+        full: bool,
+        selection: Selection | None,
+        eta: Tensor | None = None,
+    ) -> Rows:
         all_rows = transition_rows(model, act_next) if full else None
         vals, pos = deterministic_rows(model, act_next, k, selection)
         vals.index_fill_(0, torch.nonzero(model.terminal).squeeze(1), 0.0)
@@ -123,7 +131,15 @@ class Stochastic:
     name = "s"
     stochastic = True
 
-    def rows(self, model, act_next, k, full, selection, eta=None):
+    def rows(
+        self,
+        model: Model,
+        act_next: Tensor,
+        k: int,
+        full: bool,
+        selection: Selection | None,
+        eta: Tensor | None = None,
+    ) -> Rows:
         n, Z, dA = act_next.shape
         K = model.next_nb.k
         eps = torch.empty((n, K), dtype=act_next.dtype, device=act_next.device)
@@ -137,8 +153,8 @@ class Stochastic:
             s = draw_softmax(model, act_next, b)
             eps[b] = s.mean(1)
             if draws is not None:
-                eta_b = eta[b].to(s.dtype)
-                draw_moments(s, centred[b], eta_b, out=draws.moments[b])
+                eta_b = draws.eta[b].to(s.dtype)
+                draw_moments(s, draws.centred[b], eta_b, out=draws.moments[b])
         terminal = torch.nonzero(model.terminal).squeeze(1)
         eps.index_fill_(0, terminal, 0.0)  # transition_rows
         vals, pos, mass = renormalised_top(eps, k, selection)
@@ -158,7 +174,7 @@ class Stochastic:
         assert rows.mass is not None
         with torch.no_grad():
             if rows.draws is not None:
-                pull = contracted_pull(model, vals, rows.pos, rows.mass, qk, mut, rows.draws, pq)
+                pull = contracted_pull(model, rows.pos, rows.mass, qk, mut, rows.draws, pq)
             else:
                 pull = stochastic_pull(model, vals, rows.pos, rows.mass, act_next, qk, mut)
             if keep is not None and leak is not None and model.support is not None:
