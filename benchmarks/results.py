@@ -75,6 +75,23 @@ SECTIONS = (
         "trust_support_widening_gated",
         "34. Trust, a candidate not adopted: the full support widening with the gated gradient",
     ),
+    (
+        "trust_support_widening_10seeds",
+        "35. Trust, the full support widening on 10 seeds (not adopted)",
+    ),
+    ("trust_cartpole_10seeds", "36. Trust, cart-pole 10³ samples on 10 seeds: default and Eq. 34"),
+    (
+        "trust_cartpole_random_start",
+        "37. Trust, a candidate not adopted: the pessimistic fit from a random start (cart-pole)",
+    ),
+    (
+        "trust_support_step",
+        "38. Trust, a dropped candidate: the support measure on each window's first action",
+    ),
+    (
+        "trust_mc_action_factor",
+        "39. Trust, a candidate not adopted: a wider action kernel on noise-free keyboard demos",
+    ),
 )
 
 

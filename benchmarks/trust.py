@@ -82,6 +82,14 @@ SETTINGS: dict[str, dict] = {
     # Half the keyboard floor's support kernel on noise-free mountain car (the floor is ¼ of
     # the gap between levels, 0.25 there): results/trust_mc_support_narrow.md.
     "support bandwidth 0.125": {"support_bandwidth": (0.125,)},
+    # A wider transition kernel on noise-free keyboard actions, whose widening is ×1 (the
+    # support kernel stays the floor): results/trust_mc_action_factor.md, not adopted.
+    "action factor 1.5": {"action_factor": (1.5,)},
+    "action factor 2": {"action_factor": (2.0,)},
+    "action factor 3": {"action_factor": (3.0,)},
+    # The pessimistic fit from Eq. 34's start (a random policy) instead of the better-rated
+    # of the clone and random: results/trust_cartpole_10seeds.md.
+    "random start": {"init": "random"},
 }
 DEFAULT_SETTINGS = ("default (pessimism 1)", "Eq. 34 (pessimism 0)")
 
