@@ -245,10 +245,11 @@ def test_row_blocks_do_not_change_the_evaluation(variant, precision, monkeypatch
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("variant", ["d", "s"])
 def test_leak_skips_only_rows_it_can_prove_supported(variant, dtype, monkeypatch):
-    """``row_leak`` takes the log-sum-exp only where some draw's largest term lies below
-    log τ; u, λ and ∂λ/∂a are what computing it for every row gives, with log τ inside the
-    rows' densities so that blocks of two rows skip, take one row or take both (float32:
-    with ``next_shift``)."""
+    """``row_leak`` takes the full log-sum-exp only where some draw's density over the
+    first few candidates lies below log τ (``leaking_rows``); u, λ and ∂λ/∂a are what
+    computing it for every row gives, with log τ inside the rows' densities so that rows
+    are cleared by the prefix, cleared only by the full sum, or leak, in blocks of two rows
+    (float32: with ``next_shift``)."""
     from nopg_cli.nopg import objective
     from nopg_cli.nopg.kernels import action_logits
 
@@ -273,11 +274,19 @@ def test_leak_skips_only_rows_it_can_prove_supported(variant, dtype, monkeypatch
     g = (torch.bmm(torch.softmax(logits, dim=2), nbr) - act) / (sup.h * sup.h)
     dlam = -(sup.beta / sup.width) * ramp * g * (live / z)[:, None, None]
     lam = (sup.beta * u_raw.clamp(0.0, 1.0)).mean(1) * live
-    low = ((logits.amax(dim=2) + shift) < tau).any(1).reshape(-1, 2).sum(1)
-    assert {0, 1, 2} <= set(low.tolist())  # each branch of a two-row block is taken
-    assert 0 < int((u_raw > 0).sum()) and int(ramp.sum()) > 0
+    prefix = 3
+    part = torch.logsumexp(logits[:, :, :prefix], dim=2) + shift
+    kept = (part < tau + objective.LEAK_MARGIN).any(1)
+    leaks = (u_raw > 0).any(1)
+    # rows the prefix clears, rows only the full sum clears, and rows that leak
+    assert int((~kept).sum()) > 0 and int((kept & ~leaks).sum()) > 0 and int(leaks.sum()) > 0
+    assert int(ramp.sum()) > 0
 
+    monkeypatch.setattr(objective, "LEAK_PREFIX", prefix)
     monkeypatch.setattr(objective, "CHUNK_ELEMENTS", 2 * z * K)  # blocks of two rows
+    low = objective.leaking_rows(model, act)
+    assert torch.equal(low, torch.nonzero(kept).squeeze(1))
+    assert len(objective.row_blocks(len(low), z * K)) > 1
     lk = objective.row_leak(model, act, grad=True)
     tol = 1e-12 if dtype == torch.float64 else 1e-5
     torch.testing.assert_close(lk.lam, lam, rtol=tol, atol=tol)

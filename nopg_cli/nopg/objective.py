@@ -567,6 +567,47 @@ class Leak:
     u: Tensor
 
 
+LEAK_PREFIX = 16  # candidates whose share of the support density clears most rows
+LEAK_MARGIN = 1e-3  # nats
+
+
+def _density_shift(model: Model, rows: Tensor | slice, like: Tensor) -> Tensor | None:
+    """(r, 1) what takes ``rows``' log densities back to the scale log τ was set on
+    (``Model.to``'s shift of log ψ), in ``like``'s dtype; None without a shift."""
+    if model.next_shift is None:
+        return None
+    return model.next_shift[rows].to(like.dtype).unsqueeze(1)
+
+
+def leaking_rows(model: Model, act_next: Tensor, prefix: int | None = None) -> Tensor:
+    """(r,) int64, ascending: the next states where some draw's support density may fall
+    below log τ — every row that ``row_leak`` must compute in full; act_next: (n, Z, dA).
+
+    log d is a log-sum-exp of positive terms, so the sum over any of a row's candidates
+    bounds it from below: where the ``prefix`` (None: ``LEAK_PREFIX``) state-nearest ones
+    (neighbourhoods are sorted by distance) reach log τ for every draw, u = 0 with no
+    gradient, exactly. On 10⁴ pendulum transitions 16 of the 128 leave 0.5–2 % of the rows
+    (0.2–0.6 % leak), where each row's single largest term left 4–17 %: one pass over an
+    eighth of the candidates instead of all of them (NOPG-S: 26 → 8 ms a call).
+    """
+    sup = model.support
+    assert sup is not None
+    log_psi, nbr = model.next_nb.log_psi, model.nbr_actions_next
+    n, z, _ = act_next.shape
+    p = min(LEAK_PREFIX if prefix is None else prefix, nbr.shape[1])
+    out = []
+    for b in row_blocks(n, z * p):
+        part = torch.logsumexp(action_logits(log_psi[b, :p], nbr[b, :p], act_next[b], sup.h), 2)
+        by = _density_shift(model, b, part)
+        part = part if by is None else part + by
+        # The margin keeps rows whose bound clears log τ only within rounding (float32
+        # sums of 16 and of 128 terms round differently) on the exact path.
+        out.append(torch.nonzero((part < sup.log_tau + LEAK_MARGIN).any(1)).squeeze(1) + b.start)
+    if not out:
+        return torch.zeros(0, dtype=torch.int64, device=act_next.device)
+    return torch.cat(out)
+
+
 def row_leak(model: Model, act_next: Tensor, grad: bool = True) -> Leak:
     """The support measure at every (s′ᵢ, a_z) and the rows' leak (``support``), no graph.
 
@@ -580,36 +621,22 @@ def row_leak(model: Model, act_next: Tensor, grad: bool = True) -> Leak:
     live = (~model.terminal).to(act_next.dtype)
     u = torch.zeros((n, z), dtype=act_next.dtype, device=act_next.device)
     dlam = torch.zeros_like(act_next)
-    for b in row_blocks(n, z * nbr.shape[1]):
-        logits = action_logits(log_psi[b], nbr[b], act_next[b], sup.h)  # (m, Z, K)
-        shift = None
-        if model.next_shift is not None:  # back to the density the threshold was made with
-            shift = model.next_shift[b].to(logits.dtype).unsqueeze(1)
-        # log d ≥ its largest term, so a draw whose largest term clears log τ has u = 0 and
-        # no gradient: only rows where some draw's largest term falls below log τ pay for
-        # the log-sum-exp (the max is one pass without exp). Where most rows of a block
-        # need it, copying them out costs more than computing it for all.
-        top = logits.amax(dim=2)
-        low = torch.nonzero(((top if shift is None else top + shift) < sup.log_tau).any(1))
-        low = low.squeeze(1)
-        if not len(low):
-            continue
-        m = logits.shape[0]
-        if 2 * len(low) > m:
-            low = torch.arange(m, device=logits.device)
-            lg = logits
-        else:
-            lg = logits[low]
+
+    low = leaking_rows(model, act_next)
+    for c in row_blocks(len(low), z * nbr.shape[1]):
+        rows = low[c]
+        lg = action_logits(log_psi[rows], nbr[rows], act_next[rows], sup.h)  # (r, Z, K)
         log_d0 = torch.logsumexp(lg, dim=2)
-        log_d = log_d0 if shift is None else log_d0 + shift[low]
+        by = _density_shift(model, rows, log_d0)
+        log_d = log_d0 if by is None else log_d0 + by
         u_raw = (sup.log_tau - log_d) / sup.width
-        u[low + b.start] = u_raw.clamp(0.0, 1.0)
+        u[rows] = u_raw.clamp(0.0, 1.0)
         if grad and sup.beta > 0:
             ramp = (u_raw > 0) & (u_raw < 1)  # (r, Z)
             on = torch.nonzero(ramp.any(1)).squeeze(1)
             if len(on):
                 w = torch.exp(lg[on] - log_d0[on].unsqueeze(2))
-                rows_on = low[on] + b.start
+                rows_on = rows[on]
                 # NOPG-S's (r, Z, K) weights: the elementwise sum (``mean_actions``) is 2–3×
                 # a bmm's speed; NOPG-D's rows keep the bmm and so their results bit for bit.
                 wa = mean_actions(w, nbr[rows_on]) if z > 1 else torch.bmm(w, nbr[rows_on])
