@@ -24,6 +24,7 @@ the same folder, fsync, rename), so a reader never sees half a file.
 from __future__ import annotations
 
 import json
+import math
 import os
 import zipfile
 import zlib
@@ -65,6 +66,20 @@ REQUIRED_METADATA = (
     "created_at",
     "package_version",
 )
+_TEXT = ((str,), "text")
+_NUMBER = ((int, float), "a finite number ≥ 0")
+METADATA_TYPES: dict[str, tuple[tuple[type, ...], str]] = {
+    "task": _TEXT,
+    "env_id": _TEXT,
+    "source": _TEXT,
+    "created_at": _TEXT,
+    "package_version": _TEXT,
+    "env_kwargs": ((dict,), "a JSON object"),
+    "action_noise_std": _NUMBER,
+    "fps": _NUMBER,
+    "seed": ((int, type(None)), "a whole number or null"),
+}
+NON_NEGATIVE = ("action_noise_std", "fps")
 # Kernels square distances: beyond this, float64 (and float32 far sooner) loses them.
 MAX_MAGNITUDE = 1e9
 # Distances are taken in bandwidth units and squared: a bandwidth this many times smaller
@@ -297,6 +312,8 @@ def load_demos(path: str | Path) -> Demos:
         raise NopgError(f"not a readable .npz file ({str(e)[:120]})", path) from None
     except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
         raise NopgError(f"unreadable or truncated .npz file ({str(e)[:120]})", path) from None
+    except (RuntimeError, NotImplementedError) as e:  # zipfile: encrypted, unknown method
+        raise NopgError(f"unreadable .npz member ({str(e)[:120]})", path) from None
 
     if "metadata" not in contents:
         raise NopgError("not a nopg demonstration file (no metadata)", path)
@@ -389,6 +406,13 @@ def _parse_metadata(raw: np.ndarray, path: Path) -> dict[str, Any]:
         raise NopgError(f"metadata is not valid JSON ({e.msg})", path) from None
     if not isinstance(meta, dict):
         raise NopgError("metadata is not a JSON object", path)
+    return check_metadata(meta, path)
+
+
+def check_metadata(meta: dict[str, Any], path: str | Path | None) -> dict[str, Any]:
+    """``meta`` itself if it is our metadata: this format version, every required key,
+    and values of the types the readers use (a text noise level would break ``info``, a
+    list for a task name every lookup); ``NopgError`` naming ``path`` otherwise."""
     version = meta.get("format_version")
     if version != FORMAT_VERSION:
         if isinstance(version, int) and version > FORMAT_VERSION:
@@ -402,6 +426,15 @@ def _parse_metadata(raw: np.ndarray, path: Path) -> dict[str, Any]:
     missing = [k for k in REQUIRED_METADATA if k not in meta]
     if missing:
         raise NopgError(f"metadata lacks {', '.join(missing)}", path)
+    for key, (types, what) in METADATA_TYPES.items():
+        value = meta[key]
+        ok = isinstance(value, types) and not isinstance(value, bool)
+        if ok and isinstance(value, float) and not math.isfinite(value):
+            ok = False
+        if ok and key in NON_NEGATIVE and value < 0:
+            ok = False
+        if not ok:
+            raise NopgError(f"metadata {key} is {repr(value)[:60]}, not {what}", path)
     return meta
 
 

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from nopg_cli.demos import Demos, make_metadata, validate
+from nopg_cli.demos import Demos, check_metadata, make_metadata, validate
 from nopg_cli.errors import NopgError
 from nopg_cli.files import deferred_signals, process_alive
 
@@ -71,6 +71,13 @@ def check_id(dataset_id: str) -> None:
         )
 
 
+def _input_path(name: str) -> Path:
+    """Where an input named in ``Demos.files`` lies: ``minari:ID`` is that dataset's folder."""
+    if name.startswith(PREFIX):
+        return dataset_dir(name[len(PREFIX) :]).resolve()
+    return Path(name).resolve()
+
+
 # -- export -------------------------------------------------------------------------------
 def export_minari(demos: Demos, dataset_id: str, *, force: bool = False) -> Path:
     """Write ``demos`` as local Minari dataset ``dataset_id``; returns its folder.
@@ -82,7 +89,7 @@ def export_minari(demos: Demos, dataset_id: str, *, force: bool = False) -> Path
     if target.parent.is_dir():
         _recover(target)
     if target.exists():
-        inside = [f for f in demos.files if Path(f).resolve().is_relative_to(target.resolve())]
+        inside = [f for f in demos.files if _input_path(f).is_relative_to(target.resolve())]
         if inside:
             raise NopgError(f"holds this command's input ({inside[0]}); choose another id", target)
         if not force:
@@ -210,6 +217,9 @@ def load_minari(arg: str) -> Demos:
     metadata = meta.get("nopg")
     if not isinstance(metadata, dict):
         metadata = _foreign_metadata(meta, name)
+    # A dataset's nopg block is read like an .npz file's metadata: a hand-edited or
+    # foreign one would otherwise fail later, in another command, with a KeyError.
+    check_metadata(metadata, f"{name} (metadata.json's nopg entry)")
     demos = _stack(episodes, metadata, name)
     validate(demos, name)
     return demos
