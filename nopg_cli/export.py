@@ -27,6 +27,7 @@ observations drawn uniformly over the task's state bounds; a difference above
 import contextlib
 import hashlib
 import importlib.util
+import io
 import json
 import logging
 import subprocess
@@ -197,10 +198,11 @@ def _quiet_torchscript() -> Iterator[None]:
 def _write_torchscript(module: DeployedPolicy, path: Path, meta_json: str) -> None:
     with _quiet_torchscript():
         scripted = torch.jit.script(module)  # script, not trace: any batch size, any dtype
-        # A file handle, not a path: given a path, the archive is named after the file's
-        # stem, which fails for names like ".partial-p" (an --out without a suffix).
-        with open(path, "wb") as fh:
-            torch.jit.save(scripted, fh, _extra_files={METADATA_KEY: meta_json})
+        # A buffer, not a path: given a path, the archive is named after the file's stem,
+        # which fails for names like ".partial-p" (an --out without a suffix).
+        buf = io.BytesIO()
+        torch.jit.save(scripted, buf, _extra_files={METADATA_KEY: meta_json})
+    _write_bytes(path, buf)
 
 
 def _example_and_dynamic_shapes(module: DeployedPolicy) -> tuple[tuple[Tensor], dict[str, Any]]:
@@ -212,10 +214,19 @@ def _example_and_dynamic_shapes(module: DeployedPolicy) -> tuple[tuple[Tensor], 
 def _write_pt2(module: DeployedPolicy, path: Path, meta_json: str) -> None:
     args, dynamic = _example_and_dynamic_shapes(module)
     program = torch.export.export(module, args, dynamic_shapes=dynamic, strict=False)
-    # A file handle, not a path: torch.export.save logs a warning for names not ending in
-    # .pt2, and --out may name anything.
+    # A buffer, not a path: torch.export.save logs a warning for names not ending in .pt2,
+    # and --out may name anything.
+    buf = io.BytesIO()
+    torch.export.save(program, buf, extra_files={METADATA_KEY: meta_json})
+    _write_bytes(path, buf)
+
+
+def _write_bytes(path: Path, buf: io.BytesIO) -> None:
+    # torch's zip writers, given a file, turn a full disk into an internal error and, for
+    # pt2, a C++ abort when their destructor runs; serialised in memory, the disk's error
+    # is ours to raise (OSError, ENOSPC) and report.
     with open(path, "wb") as fh:
-        torch.export.save(program, fh, extra_files={METADATA_KEY: meta_json})
+        fh.write(buf.getbuffer())
 
 
 @contextlib.contextmanager

@@ -114,5 +114,9 @@ def atomic_target(path: str | Path, *, hold_signals: bool = True) -> Iterator[Pa
         try:
             yield tmp
             os.replace(tmp, path)
+        except OSError as e:
+            if e.filename is None:  # a write's ENOSPC names no file: name the one we write
+                raise OSError(e.errno, e.strerror or str(e), str(path)) from None
+            raise
         finally:
             tmp.unlink(missing_ok=True)

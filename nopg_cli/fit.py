@@ -301,6 +301,7 @@ def _check_fits_task(demos: Demos, task: Task) -> None:
     """``NopgError`` unless the data are a recording of ``task``: ≥ 2 transitions, the
     task's observation and action widths, actions inside its bounds."""
     S, A = demos.observations, demos.actions
+    files = ", ".join(demos.files) or None
     if demos.n < 2:
         raise NopgError(
             "needs at least 2 transitions to fit", demos.files[0] if demos.files else None
@@ -308,7 +309,7 @@ def _check_fits_task(demos: Demos, task: Task) -> None:
     task_low, task_high = task.action_bounds()
     if A.shape[1] != len(task_low):
         raise NopgError(
-            f"actions have {A.shape[1]} dimensions, task {task.name} has {len(task_low)}"
+            f"actions have {A.shape[1]} dimensions, task {task.name} has {len(task_low)}", files
         )
     slack = 1e-6 * (task_high - task_low)
     outside = (A < task_low - slack) | (A > task_high + slack)
@@ -323,7 +324,7 @@ def _check_fits_task(demos: Demos, task: Task) -> None:
     obs_dim = task.spaces()[0].shape[0]
     if S.shape[1] != obs_dim:
         raise NopgError(
-            f"observations have {S.shape[1]} dimensions, task {task.name} has {obs_dim}"
+            f"observations have {S.shape[1]} dimensions, task {task.name} has {obs_dim}", files
         )
 
 

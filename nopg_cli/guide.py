@@ -23,7 +23,7 @@ from nopg_cli.errors import NopgError
 from nopg_cli.fit import FitConfig
 from nopg_cli.nopg.neighbours import state_neighbours
 from nopg_cli.nopg.support import Support, conditional, log_density, unsupported
-from nopg_cli.policy import PolicyFile
+from nopg_cli.policy import PolicyFile, check_fits_task
 from nopg_cli.tasks import Task
 from nopg_cli.tasks.base import StartsAt, require
 
@@ -104,6 +104,13 @@ def support_model(pf: PolicyFile) -> SupportModel | None:
         sup=sup,
         draws=int(meta.config.get("mc_policy", DEFAULTS.mc_policy)),
     )
+
+
+def check_guide_policy(pf: PolicyFile, task: Task) -> None:
+    """``NopgError`` unless ``pf`` is a policy for ``task``: its name and its spaces."""
+    if pf.metadata.task != task.name:
+        raise NopgError(f"the guide policy is for task {pf.metadata.task!r}, not {task.name!r}")
+    check_fits_task(pf, task)
 
 
 @dataclass(frozen=True)
@@ -211,8 +218,7 @@ def make_guide(
     another task, has no support measure, or the task cannot start from a chosen state."""
     from nopg_cli.evaluate import policy_actions, rollout
 
-    if pf.metadata.task != task.name:
-        raise NopgError(f"the guide policy is for task {pf.metadata.task!r}, not {task.name!r}")
+    check_guide_policy(pf, task)
     require(task, StartsAt)
     model = support_model(pf)
     if model is None:

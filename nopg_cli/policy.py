@@ -16,7 +16,7 @@ so that ``eval`` can draw V̂(s) = ε(s)ᵀq and μ̂(s) = ε(s)ᵀμ without th
 
 from __future__ import annotations
 
-import errno
+import io
 import json
 import math
 import os
@@ -188,12 +188,19 @@ def _write_policy(path: Path, pf: PolicyFile) -> Path:
     }
     blob.update({f"state_dict.{k}": v.detach().cpu() for k, v in pf.net.state_dict().items()})
     blob.update({f"model.{k}": torch.as_tensor(v).detach().cpu() for k, v in pf.model.items()})
+    # Serialised in memory first: torch's zip writer reports a full disk as an internal
+    # "unexpected pos" RuntimeError, where our own write raises the OSError (ENOSPC) that
+    # names the problem.
+    buf = io.BytesIO()
+    torch.save(blob, buf)
     with atomic_target(path) as tmp:
-        try:
-            torch.save(blob, tmp)
-        except RuntimeError as e:  # torch's writer reports a full disk as RuntimeError
-            raise OSError(errno.EIO, f"torch.save failed: {str(e).splitlines()[0]}") from None
+        _write_file(tmp, buf.getbuffer())
     return path
+
+
+def _write_file(path: Path, data: memoryview) -> None:
+    with open(path, "wb") as fh:
+        fh.write(data)
 
 
 def save_fitted(path: str | Path, pf: PolicyFile, *, overwrite: bool = False) -> Path:
@@ -238,11 +245,17 @@ def load_policy(path: str | Path, *, need_model: bool = True) -> PolicyFile:
             "is a demonstration file (.npz), not a policy; fit one with: nopg fit " + str(path),
             path,
         )
+    if _is_exported_file(path):
+        raise NopgError(
+            "is an exported controller (nopg export's output), not a policy file; give the "
+            ".pt that nopg fit wrote",
+            path,
+        )
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise NopgError(f"not a readable policy file ({first[:120]})", path) from None
+        raise NopgError(f"not a readable policy file ({_clip(first, 120)})", path) from None
     except Exception as e:  # weights_only refusals raise UnpicklingError and friends
         raise NopgError(
             f"not a safe policy file: holds objects other than tensors ({type(e).__name__})", path
@@ -289,6 +302,23 @@ def load_policy(path: str | Path, *, need_model: bool = True) -> PolicyFile:
     return pf
 
 
+def _clip(text: str, limit: int) -> str:
+    """``text`` cut to at most ``limit`` characters at a word boundary, "…" marking a cut."""
+    if len(text) <= limit:
+        return text
+    return text[:limit].rsplit(" ", 1)[0].rstrip(" ,.;:") + " …"
+
+
+def _is_exported_file(path: Path) -> bool:
+    """A file ``nopg export`` wrote (TorchScript or pt2): its archive carries our metadata
+    as an extra file (``export.METADATA_KEY``), which a policy file never does."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return any(n.endswith("/extra/nopg.json") for n in zf.namelist())
+    except (OSError, zipfile.BadZipFile, ValueError):
+        return False
+
+
 def _is_demonstration_file(path: Path) -> bool:
     """An ``.npz`` of ours (a zip whose members are ``.npy`` arrays, one of them metadata)."""
     try:
@@ -296,6 +326,19 @@ def _is_demonstration_file(path: Path) -> bool:
             return "metadata.npy" in zf.namelist()
     except (OSError, zipfile.BadZipFile, ValueError):
         return False
+
+
+def check_fits_task(pf: PolicyFile, task: Any, path: str | Path | None = None) -> None:
+    """``NopgError`` (naming ``path``) unless the policy's observation and action widths
+    are ``task``'s: a file can name one task and hold a network made for another's spaces."""
+    obs, act = task.spaces()
+    m = pf.metadata
+    if (m.obs_dim, m.act_dim) != (obs.shape[0], act.shape[0]):
+        raise NopgError(
+            f"the policy maps {m.obs_dim} observation dimension(s) to {m.act_dim} action(s), "
+            f"but task {task.name} has {obs.shape[0]} and {act.shape[0]}",
+            path,
+        )
 
 
 def _check_consistent(pf: PolicyFile, need_model: bool) -> None:

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from nopg_cli.errors import NopgError
 from nopg_cli.files import atomic_target
 
 if TYPE_CHECKING:
@@ -326,7 +327,11 @@ def write_recording(path: Path, data: EvalData) -> Path:
     # Streamed to a side name and renamed when complete: an interrupt or a full disk never
     # leaves a truncated recording (which `rerun rrd verify` would accept) under ``path``.
     with atomic_target(path, hold_signals=False) as partial:
-        _stream(partial, path.stem, data)
+        try:
+            _stream(partial, path.stem, data)
+        except RuntimeError as e:  # rerun's file writer: a full disk, an I/O error
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise NopgError(f"could not write the recording ({first[:100]})", path) from None
     return path
 
 

@@ -7,6 +7,7 @@ README's "Guarantees" section states instead.
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import os
@@ -210,16 +211,15 @@ def test_unwritable_output_is_refused_before_the_fit(cli, fitted, tmp_path, monk
 def test_a_failed_save_keeps_the_fit_under_a_rescue_name(cli, fitted, tmp_path, monkeypatch):
     import nopg_cli.policy as policy_mod
 
-    real, calls = torch.save, []
+    real, calls = policy_mod._write_file, []
 
-    def disk_full_once(obj, f, *a, **k):
-        calls.append(f)
-        if len(calls) == 1:  # torch reports a full disk as RuntimeError, not OSError
-            raise RuntimeError("[enforce fail at inline_container.cc:778] . PytorchStreamWriter "
-                               "failed writing file data/0: file write failed")  # fmt: skip
-        return real(obj, f, *a, **k)
+    def disk_full_once(path, data):
+        calls.append(path)
+        if len(calls) == 1:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(path, data)
 
-    monkeypatch.setattr(policy_mod.torch, "save", disk_full_once)
+    monkeypatch.setattr(policy_mod, "_write_file", disk_full_once)
     out = tmp_path / "p.pt"
     r = cli("fit", fitted["demo"], "--out", out, "--iterations", "1", "--quiet")
     one_line_error(r, "rescued")
