@@ -46,7 +46,7 @@ from torch import Tensor, nn
 from nopg_cli import __version__
 from nopg_cli.errors import NopgError
 from nopg_cli.files import atomic_target, check_writable, refuse_existing, refuse_own_input
-from nopg_cli.policy import PolicyFile, PolicyNet, load_policy
+from nopg_cli.policy import PolicyFile, PolicyNet, check_fits_task, load_policy
 
 FORMATS = ("torchscript", "pt2", "onnx")
 SUFFIXES = {"torchscript": ".ts.pt", "pt2": ".pt2", "onnx": ".onnx"}
@@ -400,6 +400,13 @@ def export_policy(
     refuse_own_input(target, [policy_path])
     refuse_existing(target, force)
     pf = load_policy(policy_path, need_model=False)  # the network is all an export needs
+    from nopg_cli.tasks import get_task
+
+    try:
+        task = get_task(pf.metadata.task)
+    except NopgError as e:
+        raise NopgError(e.problem, policy_path) from None
+    check_fits_task(pf, task, policy_path)
     check_writable(target)
     if fmt == "onnx":
         _check_onnx_available()

@@ -47,9 +47,10 @@ def check_writable(path: str | Path) -> None:
     path = Path(path)
     if path.is_dir():
         raise NopgError("is a folder, not a file name", path)
-    blocker = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
-    if blocker is not None:  # mkdir would say "File exists", which names nothing useful
-        raise NopgError(f"{blocker} is a file, not a folder", path)
+    # mkdir would say "File exists", which names nothing useful (a dangling link too)
+    blocker = next((p for p in path.parents if p.is_symlink() or p.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        raise NopgError(f"{blocker} is not a folder", path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.probe-"):

@@ -331,6 +331,8 @@ def write_recording(path: Path, data: EvalData) -> Path:
             _stream(partial, path.stem, data)
         except RuntimeError as e:  # rerun's file writer: a full disk, an I/O error
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            if not any(w in first.lower() for w in ("write", "writer", "os error")):
+                raise  # not the file: a bug, which keeps its traceback
             raise NopgError(f"could not write the recording ({first[:100]})", path) from None
     return path
 

@@ -205,7 +205,7 @@ def test_unwritable_output_is_refused_before_the_fit(cli, fitted, tmp_path, monk
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     r = cli("fit", fitted["demo"], "--out", blocker / "p.pt", "--quiet")
-    one_line_error(r, "is a file, not a folder")
+    one_line_error(r, "file is not a folder")
 
 
 def test_a_failed_save_keeps_the_fit_under_a_rescue_name(cli, fitted, tmp_path, monkeypatch):

@@ -276,7 +276,7 @@ def test_leak_skips_only_rows_it_can_prove_supported(variant, dtype, monkeypatch
     lam = (sup.beta * u_raw.clamp(0.0, 1.0)).mean(1) * live
     prefix = 3
     part = torch.logsumexp(logits[:, :, :prefix], dim=2) + shift
-    kept = (part < tau + objective.LEAK_MARGIN).any(1)
+    kept = (part < tau + objective.LEAK_MARGIN + 1e-5 * abs(tau)).any(1)
     leaks = (u_raw > 0).any(1)
     # rows the prefix clears, rows only the full sum clears, and rows that leak
     assert int((~kept).sum()) > 0 and int((kept & ~leaks).sum()) > 0 and int(leaks.sum()) > 0
@@ -288,6 +288,12 @@ def test_leak_skips_only_rows_it_can_prove_supported(variant, dtype, monkeypatch
     assert torch.equal(low, torch.nonzero(kept).squeeze(1))
     assert len(objective.row_blocks(len(low), z * K)) > 1
     lk = objective.row_leak(model, act, grad=True)
+    # Bit for bit what the full pass over every row gives (an infinite margin sends all
+    # rows there).
+    monkeypatch.setattr(objective, "LEAK_MARGIN", math.inf)
+    every = objective.row_leak(model, act, grad=True)
+    for a, b in ((lk.lam, every.lam), (lk.grad, every.grad), (lk.u, every.u)):
+        assert torch.equal(a, b)
     tol = 1e-12 if dtype == torch.float64 else 1e-5
     torch.testing.assert_close(lk.lam, lam, rtol=tol, atol=tol)
     torch.testing.assert_close(lk.grad, dlam, rtol=tol, atol=tol * float(dlam.abs().max()))

@@ -15,7 +15,7 @@ import torch
 
 from nopg_cli import export as export_mod
 from nopg_cli import viz as viz_mod
-from nopg_cli.demos import check_metadata, load_demos, save_demos
+from nopg_cli.demos import check_metadata, save_demos
 from nopg_cli.errors import NopgError
 from tests.conftest import synthetic_demos
 
@@ -64,7 +64,10 @@ def test_a_policy_whose_network_does_not_fit_its_task_is_refused(cli, policy, tm
     r = cli("record", "pendulum", "--source", "random", "--samples", "5", "--guide", wrong,
             "--out", tmp_path / "g.npz")  # fmt: skip
     one_line(r, str(wrong), "task pendulum has 3")
+    out = tmp_path / "w.ts.pt"
+    one_line(cli("export", wrong, "--out", out), str(wrong), "task pendulum has 3")
     assert wrong.read_bytes() == before and not (tmp_path / "g.npz").exists()
+    assert not out.exists()
 
 
 @pytest.mark.parametrize(
@@ -150,6 +153,35 @@ def test_a_failed_write_names_the_file_it_was_writing(cli, policy, tmp_path, mon
         assert not out.exists() and not list(tmp_path.glob(".full*"))
 
 
+def test_an_output_under_a_file_or_a_dangling_link_says_so(cli, policy, tmp_path):
+    blocker = tmp_path / "a.npz"
+    blocker.write_bytes(b"x")
+    dangling = tmp_path / "gone"
+    dangling.symlink_to(tmp_path / "nowhere")
+    for parent in (blocker, dangling):
+        out = parent / "p.pt"
+        r = cli("fit", policy["demo"], "--iterations", "1", "--out", out)
+        one_line(r, str(out), f"{parent} is not a folder")
+    assert blocker.read_bytes() == b"x"
+
+
+def test_a_rerun_error_that_is_not_about_the_file_keeps_its_traceback(policy, tmp_path,
+                                                                      monkeypatch):  # fmt: skip
+    from nopg_cli.evaluate import build_eval_data
+    from nopg_cli.policy import load_policy
+    from nopg_cli.tasks import get_task
+
+    def bug(target, name, data):
+        raise RuntimeError("index out of range in a blueprint")
+
+    monkeypatch.setattr(viz_mod, "_stream", bug)
+    pf = load_policy(policy["policy"])
+    data = build_eval_data(pf, get_task("mountaincar"), episodes=1)
+    with pytest.raises(RuntimeError, match="blueprint"):
+        viz_mod.write_recording(tmp_path / "b.rrd", data)
+    assert not list(tmp_path.glob("*b.rrd*"))
+
+
 def test_a_recording_rerun_cannot_finish_is_a_one_line_error(cli, policy, tmp_path, monkeypatch):
     def writer_died(target, name, data):
         Path(target).write_bytes(b"half")
@@ -185,9 +217,8 @@ def test_minari_export_never_replaces_the_dataset_it_reads(cli, policy, tmp_path
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     assert cli("minari", "export", policy["demo"], "--id", "t/own-v0").exit_code == 0
-    meta_file = dataset_dir("t/own-v0") / "data" / "metadata.json"
-    before = meta_file.read_bytes()
+    data = dataset_dir("t/own-v0") / "data"
+    before = {f.name: f.read_bytes() for f in data.iterdir()}
     r = cli("minari", "export", "minari:t/own-v0", "--id", "t/own-v0", "--force")
     one_line(r, "this command's input")
-    assert meta_file.read_bytes() == before
-    assert load_demos(policy["demo"]).n == 60
+    assert {f.name: f.read_bytes() for f in data.iterdir()} == before

@@ -568,7 +568,7 @@ class Leak:
 
 
 LEAK_PREFIX = 16  # candidates whose share of the support density clears most rows
-LEAK_MARGIN = 1e-3  # nats
+LEAK_MARGIN = 1e-3  # nats, plus 1e-5 |log τ| (``leaking_rows``)
 
 
 def _density_shift(model: Model, rows: Tensor | slice, like: Tensor) -> Tensor | None:
@@ -595,14 +595,16 @@ def leaking_rows(model: Model, act_next: Tensor, prefix: int | None = None) -> T
     log_psi, nbr = model.next_nb.log_psi, model.nbr_actions_next
     n, z, _ = act_next.shape
     p = min(LEAK_PREFIX if prefix is None else prefix, nbr.shape[1])
+    # The margin keeps rows whose bound clears log τ only within rounding (float32 sums of
+    # 16 and of 128 terms round differently, by a step that grows with |log τ|) on the
+    # exact path.
+    margin = LEAK_MARGIN + 1e-5 * abs(sup.log_tau)
     out = []
     for b in row_blocks(n, z * p):
         part = torch.logsumexp(action_logits(log_psi[b, :p], nbr[b, :p], act_next[b], sup.h), 2)
         by = _density_shift(model, b, part)
         part = part if by is None else part + by
-        # The margin keeps rows whose bound clears log τ only within rounding (float32
-        # sums of 16 and of 128 terms round differently) on the exact path.
-        out.append(torch.nonzero((part < sup.log_tau + LEAK_MARGIN).any(1)).squeeze(1) + b.start)
+        out.append(torch.nonzero((part < sup.log_tau + margin).any(1)).squeeze(1) + b.start)
     if not out:
         return torch.zeros(0, dtype=torch.int64, device=act_next.device)
     return torch.cat(out)
