@@ -12,8 +12,11 @@ import signal
 import sys
 from types import FrameType
 
+_EARLY: list[int] = []
+
 
 def _early(signum: int, frame: FrameType | None) -> None:
+    _EARLY.append(signum)
     sys.stderr.write("interrupted: nothing started\n")
     raise SystemExit(130)
 
@@ -22,6 +25,9 @@ def run() -> None:
     signal.signal(signal.SIGINT, _early)
     signal.signal(signal.SIGTERM, _early)
     from nopg_cli import cli
+
+    if _EARLY:  # the SystemExit was lost inside an import (``nopg_cli.interrupts``)
+        _exit_now(130)
 
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:

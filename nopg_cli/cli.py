@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import click
 import numpy as np
 
-from nopg_cli import __version__
+from nopg_cli import __version__, interrupts
 from nopg_cli.errors import NopgError
 from nopg_cli.files import check_writable, deferred_signals, refuse_existing, refuse_own_input
 
@@ -110,19 +110,15 @@ def _interrupt_caused(e: BaseException) -> bool:
 def main() -> None:
     """Learn controllers from a handful of demonstrations with NOPG
     (Nonparametric Off-Policy Policy Gradient)."""
+    interrupts.RECEIVED.clear()  # a fresh command (tests run many in one process)
     if threading.current_thread() is threading.main_thread():
         # SIGTERM (a scheduler, `kill`) stops like Ctrl+C: each command saves what it has.
-        signal.signal(signal.SIGTERM, _interrupt)
-        signal.signal(signal.SIGINT, _interrupt)
+        signal.signal(signal.SIGTERM, interrupts.handler)
+        signal.signal(signal.SIGINT, interrupts.handler)
 
 
-# Signals ``_interrupt`` turned into KeyboardInterrupt in this process (``__main__`` reads it).
-INTERRUPTS: list[int] = []
-
-
-def _interrupt(signum: int, frame: Any) -> None:
-    INTERRUPTS.append(signum)
-    raise KeyboardInterrupt
+# The signals turned into KeyboardInterrupt in this process (``__main__`` reads it).
+INTERRUPTS = interrupts.RECEIVED
 
 
 SOURCES = ("keyboard", "script", "random", "grid")

@@ -18,6 +18,7 @@ from tqdm import tqdm
 from nopg_cli import __version__
 from nopg_cli.demos import MAX_MAGNITUDE, MAX_REACH, Demos
 from nopg_cli.errors import NopgError
+from nopg_cli.interrupts import raise_if_interrupted
 from nopg_cli.mirror import mirrored
 from nopg_cli.model_step import coarsen, task_step
 from nopg_cli.nopg.bandwidth import action_widening, cross_validate, isotropic_actions
@@ -663,6 +664,7 @@ def optimise(
     net = make_policy(cfg.variant, prep.data.observations, low, high, cfg.seed)
     up = Updater(prep, net, cfg)
     t0 = time.perf_counter()
+    raise_if_interrupted()  # a signal the preparation lost: nothing to save yet
     info: dict[str, Any] = {"starts_tried": choose_start(up, prep.data, cfg, previous)}
     info["truncation_bound"] = {"initial": up.bound()}
     first = up.evaluate(up.model.next_nb.k, grad=False, rows=cfg.k is None)
@@ -685,6 +687,7 @@ def optimise(
         tqdm.write(f"{desc}: {cfg.iterations} updates; Ctrl+C now stops and saves", file=sys.stderr)
     try:
         for it in bar:
+            raise_if_interrupted()  # one the loop's own handler did not see
             recheck = cfg.k is None and cfg.recheck_every and (it + 1) % cfg.recheck_every == 0
             ev = up.evaluate(k, rows=bool(recheck))
             grads_ok = up.backward(ev)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,16 @@ def pytest_configure(config: pytest.Config) -> None:
     # Runs after hypothesis' own option handling: "ci" unless a profile was asked for.
     if not config.getoption("hypothesis_profile", None):
         settings.load_profile("ci")
+
+
+@pytest.fixture(autouse=True)
+def _no_interrupt_left_over() -> Iterator[None]:
+    """A test that records a signal (``interrupts.RECEIVED``) must not stop the next test's
+    fits, which check the record outside any command."""
+    yield
+    from nopg_cli import interrupts
+
+    interrupts.RECEIVED.clear()
 
 
 def synthetic_demos(

@@ -291,3 +291,55 @@ def test_guided_record(tmp_path, nopg_process, policy, sig):
     assert demos.metadata["guided_by"] == policy.name
     if said is not None:
         assert demos.n_episodes == int(said.group(1)) > 0
+
+
+def test_an_interrupt_whose_exception_was_lost_still_stops_the_fit(cli, demo, tmp_path,
+                                                                   monkeypatch):  # fmt: skip
+    """A signal whose KeyboardInterrupt some code swallowed (a bare ``except:`` in a lazy
+    import) is still on record (``interrupts.RECEIVED``): the fit stops at its next
+    checkpoint instead of running all its updates (50 here: without the record the fit
+    would finish them and the test fail). Lost during the preparation: nothing is
+    saved, exit 130; lost during the updates: the policy so far is saved."""
+    import nopg_cli.fit as fit_mod
+    from nopg_cli import interrupts
+
+    real_prepare, real_step = fit_mod.prepare, fit_mod.Updater.step
+
+    def lost_in_preparation(*a, **k):
+        out = real_prepare(*a, **k)
+        interrupts.RECEIVED.append(signal.SIGTERM)  # the handler ran; its exception is gone
+        return out
+
+    monkeypatch.setattr(fit_mod, "prepare", lost_in_preparation)
+    out = tmp_path / "p.pt"
+    r = cli("fit", demo, "--out", out, "--iterations", "50", "--quiet")
+    assert r.exit_code == 130 and "nothing to save" in r.stderr and not out.exists(), r.stderr
+
+    steps = []
+
+    def lost_in_updates(self, ev):
+        steps.append(1)
+        if len(steps) == 3:
+            interrupts.RECEIVED.append(signal.SIGINT)
+        return real_step(self, ev)
+
+    monkeypatch.setattr(fit_mod, "prepare", real_prepare)
+    monkeypatch.setattr(fit_mod.Updater, "step", lost_in_updates)
+    r = cli("fit", demo, "--out", out, "--iterations", "50", "--quiet")
+    assert r.exit_code == 0 and "stopped early: interrupted" in r.stderr, r.stderr
+    assert len(steps) == 3 and load_policy(out).metadata.stop_reason == "interrupted"
+
+
+def test_an_early_signal_lost_inside_an_import_still_exits_130():
+    """``__main__``'s handler before the imports raises SystemExit; if an import swallowed
+    it, the record makes the program exit 130 once the imports are done."""
+    code = (
+        "import sys\n"
+        "import nopg_cli.__main__ as m\n"
+        "m._EARLY.append(15)\n"
+        "sys.argv = ['nopg', '--version']\n"
+        "m.run()\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       cwd=REPO)  # fmt: skip
+    assert r.returncode == 130 and "version" not in r.stdout, (r.returncode, r.stdout, r.stderr)

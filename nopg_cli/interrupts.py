@@ -1,0 +1,29 @@
+"""Ctrl+C and SIGTERM as the commands see them: a KeyboardInterrupt, and a record of the
+signal that outlives the exception.
+
+Python raises a handler's exception wherever the main thread happens to be, and some code
+there loses it: an exception raised in a class body's ``__set_name__`` comes out as a
+RuntimeError (``cli._interrupt_caused`` unwraps that), and a library's bare ``except:``
+around an optional import swallows it. A fit whose SIGTERM was lost so ran on into its
+100 000 updates in a CI run's signal test. The long loops check the record
+(``raise_if_interrupted``), so a lost interrupt still stops them at their next step.
+"""
+
+from __future__ import annotations
+
+from types import FrameType
+
+# Signals ``handler`` turned into KeyboardInterrupt in this process (``__main__`` reads it).
+RECEIVED: list[int] = []
+
+
+def handler(signum: int, frame: FrameType | None) -> None:
+    RECEIVED.append(signum)
+    raise KeyboardInterrupt
+
+
+def raise_if_interrupted() -> None:
+    """KeyboardInterrupt if a signal arrived in this process, handled or not: every one
+    means "stop", and the exception it raised may have been lost on the way."""
+    if RECEIVED:
+        raise KeyboardInterrupt
