@@ -333,10 +333,7 @@ def _load_guide(path: Path, task: Any, seed: int) -> Any:
     from nopg_cli.policy import load_policy
 
     pf = load_policy(path)
-    try:
-        check_guide_policy(pf, task)  # before the message that it is being rolled out
-    except NopgError as e:
-        raise NopgError(e.problem, path) from None
+    check_guide_policy(pf, task, path)  # before the message that it is being rolled out
     click.echo(f"guide: rolling out {path.name} to find where it leaves its data", err=True)
     try:
         guide = make_guide(pf, task, seed=seed)
@@ -511,9 +508,10 @@ def evaluate_cmd(
     from nopg_cli.evaluate import build_eval_data
     from nopg_cli.policy import check_fits_task, load_policy
     from nopg_cli.report import eval_summary
+    from nopg_cli.tasks import get_task
 
     pf = load_policy(policy)
-    task = _task_named(pf.metadata.task, policy)
+    task = get_task(pf.metadata.task, policy)
     check_fits_task(pf, task, policy)
     pngs = ("value_map.png", "state_distribution.png", "phase_trajectories.png")
     outputs = [] if rrd is None else [rrd]
@@ -733,9 +731,10 @@ def fit(
     from nopg_cli.demos import load_many
     from nopg_cli.fit import run_fit
     from nopg_cli.policy import save_fitted
+    from nopg_cli.tasks import get_task
 
     demos = load_many(files)
-    task = _task_named(demos.task, ", ".join(map(str, files)))
+    task = get_task(demos.task, ", ".join(map(str, files)))
     variant = options["variant"]
     out = out or Path("policies") / f"{task.name.replace('/', '_')}-nopg-{variant}.pt"
     refuse_own_input(out, (*files, *([refit] if refit else [])))
@@ -769,16 +768,6 @@ def fit(
         click.echo(f"stopped early: {state.stop_reason}; saved the last good policy", err=True)
         if state.stop_reason != "interrupted":
             sys.exit(1)
-
-
-def _task_named(name: str, where: str | Path) -> Any:
-    """The task a file names; an unknown one is reported against the file."""
-    from nopg_cli.tasks import get_task
-
-    try:
-        return get_task(name)
-    except NopgError as e:
-        raise NopgError(e.problem, e.path or where) from None
 
 
 def _previous_policy(path: Path, task: str) -> Any:

@@ -402,11 +402,7 @@ def export_policy(
     pf = load_policy(policy_path, need_model=False)  # the network is all an export needs
     from nopg_cli.tasks import get_task
 
-    try:
-        task = get_task(pf.metadata.task)
-    except NopgError as e:
-        raise NopgError(e.problem, policy_path) from None
-    check_fits_task(pf, task, policy_path)
+    check_fits_task(pf, get_task(pf.metadata.task, policy_path), policy_path)
     check_writable(target)
     if fmt == "onnx":
         _check_onnx_available()

@@ -14,6 +14,7 @@ is still missing rather than to the gap just filled.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -106,11 +107,14 @@ def support_model(pf: PolicyFile) -> SupportModel | None:
     )
 
 
-def check_guide_policy(pf: PolicyFile, task: Task) -> None:
-    """``NopgError`` unless ``pf`` is a policy for ``task``: its name and its spaces."""
+def check_guide_policy(pf: PolicyFile, task: Task, path: str | Path | None = None) -> None:
+    """``NopgError`` (naming ``path``) unless ``pf`` is a policy for ``task``: its name and
+    its spaces."""
     if pf.metadata.task != task.name:
-        raise NopgError(f"the guide policy is for task {pf.metadata.task!r}, not {task.name!r}")
-    check_fits_task(pf, task)
+        raise NopgError(
+            f"the guide policy is for task {pf.metadata.task!r}, not {task.name!r}", path
+        )
+    check_fits_task(pf, task, path)
 
 
 @dataclass(frozen=True)

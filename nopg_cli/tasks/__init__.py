@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import pkgutil
 from collections.abc import Iterable
+from pathlib import Path
 
 import gymnasium as gym
 
@@ -35,13 +36,14 @@ def known_tasks() -> str:
     return ", ".join(TASKS) + ", or any gymnasium id with Box spaces"
 
 
-def get_task(name: str) -> Task:
-    """The task called ``name``: a registered one, else a gymnasium id."""
+def get_task(name: str, where: str | Path | None = None) -> Task:
+    """The task called ``name``: a registered one, else a gymnasium id. ``where``: the
+    file that names it, which an unknown name is reported against."""
     if name in TASKS:
         return TASKS[name]()
     if name in gym.registry:
         return gym_task(name)
-    raise NopgError(f"unknown task {name!r}; known tasks: {known_tasks()}")
+    raise NopgError(f"unknown task {name!r}; known tasks: {known_tasks()}", where)
 
 
 __all__ = ["TASKS", "KeyMap", "PhasePlane", "Task", "get_task", "known_tasks", "register"]
