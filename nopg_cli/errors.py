@@ -15,3 +15,10 @@ class NopgError(Exception):
         self.problem = problem
         self.path = None if path is None else str(path)
         super().__init__(f"{self.path}: {problem}" if self.path else problem)
+
+
+def first_line(e: BaseException) -> str:
+    """The first line of ``e``'s message (its type's name where it has none): what a
+    one-line error quotes of a library's multi-line text."""
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__

@@ -45,7 +45,13 @@ from torch import Tensor, nn
 
 from nopg_cli import __version__
 from nopg_cli.errors import NopgError
-from nopg_cli.files import atomic_target, check_writable, refuse_existing, refuse_own_input
+from nopg_cli.files import (
+    atomic_target,
+    check_writable,
+    refuse_existing,
+    refuse_own_input,
+    write_serialised,
+)
 from nopg_cli.policy import PolicyFile, PolicyNet, check_fits_task, load_policy
 
 FORMATS = ("torchscript", "pt2", "onnx")
@@ -202,7 +208,7 @@ def _write_torchscript(module: DeployedPolicy, path: Path, meta_json: str) -> No
         # which fails for names like ".partial-p" (an --out without a suffix).
         buf = io.BytesIO()
         torch.jit.save(scripted, buf, _extra_files={METADATA_KEY: meta_json})
-    _write_bytes(path, buf)
+    write_serialised(path, buf.getbuffer())
 
 
 def _example_and_dynamic_shapes(module: DeployedPolicy) -> tuple[tuple[Tensor], dict[str, Any]]:
@@ -218,15 +224,7 @@ def _write_pt2(module: DeployedPolicy, path: Path, meta_json: str) -> None:
     # and --out may name anything.
     buf = io.BytesIO()
     torch.export.save(program, buf, extra_files={METADATA_KEY: meta_json})
-    _write_bytes(path, buf)
-
-
-def _write_bytes(path: Path, buf: io.BytesIO) -> None:
-    # torch's zip writers, given a file, turn a full disk into an internal error and, for
-    # pt2, a C++ abort when their destructor runs; serialised in memory, the disk's error
-    # is ours to raise (OSError, ENOSPC) and report.
-    with open(path, "wb") as fh:
-        fh.write(buf.getbuffer())
+    write_serialised(path, buf.getbuffer())
 
 
 @contextlib.contextmanager

@@ -32,8 +32,8 @@ import torch
 from torch import Tensor, nn
 
 from nopg_cli.demos import MAX_MAGNITUDE, MAX_REACH
-from nopg_cli.errors import NopgError
-from nopg_cli.files import atomic_target, refuse_existing
+from nopg_cli.errors import NopgError, first_line
+from nopg_cli.files import atomic_target, refuse_existing, write_serialised
 from nopg_cli.optim import Adam
 from nopg_cli.policy_metadata import EVAL_FIELDS, PolicyMetadata
 
@@ -188,19 +188,11 @@ def _write_policy(path: Path, pf: PolicyFile) -> Path:
     }
     blob.update({f"state_dict.{k}": v.detach().cpu() for k, v in pf.net.state_dict().items()})
     blob.update({f"model.{k}": torch.as_tensor(v).detach().cpu() for k, v in pf.model.items()})
-    # Serialised in memory first: torch's zip writer reports a full disk as an internal
-    # "unexpected pos" RuntimeError, where our own write raises the OSError (ENOSPC) that
-    # names the problem.
-    buf = io.BytesIO()
+    buf = io.BytesIO()  # in memory first: ``files.write_serialised``
     torch.save(blob, buf)
     with atomic_target(path) as tmp:
-        _write_file(tmp, buf.getbuffer())
+        write_serialised(tmp, buf.getbuffer())
     return path
-
-
-def _write_file(path: Path, data: memoryview) -> None:
-    with open(path, "wb") as fh:
-        fh.write(data)
 
 
 def save_fitted(path: str | Path, pf: PolicyFile, *, overwrite: bool = False) -> Path:
@@ -254,8 +246,7 @@ def load_policy(path: str | Path, *, need_model: bool = True) -> PolicyFile:
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise NopgError(f"not a readable policy file ({_clip(first, 120)})", path) from None
+        raise NopgError(f"not a readable policy file ({_clip(first_line(e), 120)})", path) from None
     except Exception as e:  # weights_only refusals raise UnpicklingError and friends
         raise NopgError(
             f"not a safe policy file: holds objects other than tensors ({type(e).__name__})", path

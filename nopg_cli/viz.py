@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from nopg_cli.errors import NopgError
+from nopg_cli.errors import NopgError, first_line
 from nopg_cli.files import atomic_target
 
 if TYPE_CHECKING:
@@ -330,7 +330,7 @@ def write_recording(path: Path, data: EvalData) -> Path:
         try:
             _stream(partial, path.stem, data)
         except RuntimeError as e:  # rerun's file writer: a full disk, an I/O error
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            first = first_line(e)
             if not any(w in first.lower() for w in ("write", "writer", "os error")):
                 raise  # not the file: a bug, which keeps its traceback
             raise NopgError(f"could not write the recording ({first[:100]})", path) from None

@@ -211,7 +211,7 @@ def test_unwritable_output_is_refused_before_the_fit(cli, fitted, tmp_path, monk
 def test_a_failed_save_keeps_the_fit_under_a_rescue_name(cli, fitted, tmp_path, monkeypatch):
     import nopg_cli.policy as policy_mod
 
-    real, calls = policy_mod._write_file, []
+    real, calls = policy_mod.write_serialised, []
 
     def disk_full_once(path, data):
         calls.append(path)
@@ -219,7 +219,7 @@ def test_a_failed_save_keeps_the_fit_under_a_rescue_name(cli, fitted, tmp_path, 
             raise OSError(errno.ENOSPC, "No space left on device")
         return real(path, data)
 
-    monkeypatch.setattr(policy_mod, "_write_file", disk_full_once)
+    monkeypatch.setattr(policy_mod, "write_serialised", disk_full_once)
     out = tmp_path / "p.pt"
     r = cli("fit", fitted["demo"], "--out", out, "--iterations", "1", "--quiet")
     one_line_error(r, "rescued")

@@ -145,7 +145,7 @@ def test_a_failed_write_names_the_file_it_was_writing(cli, policy, tmp_path, mon
     def disk_full(path, buf):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(export_mod, "_write_bytes", disk_full)
+    monkeypatch.setattr(export_mod, "write_serialised", disk_full)
     for fmt in ("torchscript", "pt2"):
         out = tmp_path / f"full.{fmt}"
         r = cli("export", policy["policy"], "--format", fmt, "--out", out)
