@@ -262,8 +262,11 @@ def _write_onnx(module: DeployedPolicy, path: Path, meta_json: str) -> None:
         )
     assert program is not None  # the dynamo exporter always returns its ONNXProgram
     program.model.metadata_props[METADATA_KEY] = meta_json
-    # One self-contained file: a controller should not have to carry a side .data file.
-    program.save(path, external_data=False)
+    # One self-contained file (weights inline: no side .data file for a controller to
+    # carry), serialised here and written by our own code, so a full disk is the OSError
+    # that names the file (``write_serialised``). The same bytes as ``program.save(path,
+    # external_data=False)``.
+    write_serialised(path, program.model_proto.SerializeToString())
 
 
 def _check_onnx_available() -> None:

@@ -146,7 +146,7 @@ def test_a_failed_write_names_the_file_it_was_writing(cli, policy, tmp_path, mon
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(export_mod, "write_serialised", disk_full)
-    for fmt in ("torchscript", "pt2"):
+    for fmt in ("torchscript", "pt2", "onnx"):
         out = tmp_path / f"full.{fmt}"
         r = cli("export", policy["policy"], "--format", fmt, "--out", out)
         one_line(r, str(out), "No space left on device")
