@@ -589,6 +589,10 @@ def leaking_rows(model: Model, act_next: Tensor, prefix: int | None = None) -> T
     gradient, exactly. On 10⁴ pendulum transitions 16 of the 128 leave 0.5–2 % of the rows
     (0.2–0.6 % leak), where each row's single largest term left 4–17 %: one pass over an
     eighth of the candidates instead of all of them (NOPG-S: 26 → 8 ms a call).
+    The test is Σ exp(ℓ − log τ) ≥ 1 rather than a log-sum-exp against log τ: no row
+    maximum to find and no logarithm. A term that overflows makes the sum inf, which clears
+    (as the row's density does); terms that all underflow make it 0, which sends the row to
+    the exact pass: either way nothing is skipped that could leak.
     """
     sup = model.support
     assert sup is not None
@@ -601,10 +605,11 @@ def leaking_rows(model: Model, act_next: Tensor, prefix: int | None = None) -> T
     margin = LEAK_MARGIN + 1e-5 * abs(sup.log_tau)
     out = []
     for b in row_blocks(n, z * p):
-        part = torch.logsumexp(action_logits(log_psi[b, :p], nbr[b, :p], act_next[b], sup.h), 2)
-        by = _density_shift(model, b, part)
-        part = part if by is None else part + by
-        out.append(torch.nonzero((part < sup.log_tau + margin).any(1)).squeeze(1) + b.start)
+        lg = action_logits(log_psi[b, :p], nbr[b, :p], act_next[b], sup.h)  # (m, Z, p)
+        by = _density_shift(model, b, lg)
+        above = sup.log_tau + margin if by is None else (sup.log_tau + margin) - by.unsqueeze(2)
+        mass = (lg - above).exp_().sum(2)  # (m, Z): d / (τ e^margin) over the prefix
+        out.append(torch.nonzero((~(mass >= 1.0)).any(1)).squeeze(1) + b.start)
     if not out:
         return torch.zeros(0, dtype=torch.int64, device=act_next.device)
     return torch.cat(out)
