@@ -46,6 +46,7 @@ from typing import Protocol
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+import torch
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from nopg_cli.errors import NopgError
@@ -79,7 +80,9 @@ def skeleton(P: sp.csr_matrix, m: int) -> sp.csr_matrix:
     if k <= m or P.nnz != n * k:
         return P
     vals = P.data.reshape(n, k)
-    pos = np.argpartition(vals, k - m, axis=1)[:, k - m :]
+    # torch's top-k, not numpy's argpartition: for m ≈ k/6 it is 6× faster (10⁴ × 92,
+    # m = 15: 2 ms against 12.5), where for P̂'s own k ≈ K/2…K it is the slower one.
+    pos = torch.from_numpy(vals).topk(m, dim=1, sorted=False).indices.numpy()
     # Flat indices into P's arrays: 4× faster than take_along_axis at 10⁴ × 91.
     flat = (pos + (np.arange(n, dtype=np.intp) * k)[:, None]).ravel()
     v, c = P.data[flat].reshape(n, m), P.indices[flat].reshape(n, m)
