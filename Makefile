@@ -8,7 +8,7 @@ DEMO   := demo-out
 
 PEERS  := .venv-peers
 
-.PHONY: install test test-fast lint demo bench bench-quick bench-peers peers-venv clean
+.PHONY: install test test-fast lint demo bench bench-quick bench-peers bench-backends peers-venv clean
 
 install: $(STAMP)
 
@@ -61,6 +61,13 @@ bench: install
 	for b in $(SOLO_BENCHES); do SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.$$b || exit 1; done
 	$(PY) -m benchmarks.speed --variant s --sizes 1000 3000 10000 30000 100000 \
 		--out benchmarks/results/speed_s.md
+	$(PY) -m benchmarks.results
+
+# make bench's cell benchmarks run twice, serial and on a local Ray, timed and compared
+# (benchmarks/results/backends.md); BENCHES=... picks some (all of them take hours).
+BENCHES ?=
+bench-backends: install
+	SDL_VIDEODRIVER=dummy $(PY) -m benchmarks.backends $(if $(BENCHES),--benches $(BENCHES))
 	$(PY) -m benchmarks.results
 
 # d3rlpy pins gymnasium==1.0.0, so the peers benchmark has its own environment.

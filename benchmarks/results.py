@@ -92,6 +92,7 @@ SECTIONS = (
         "trust_mc_action_factor",
         "39. Trust, a candidate not adopted: a wider action kernel on noise-free keyboard demos",
     ),
+    ("backends", "40. Cell benchmarks: serial against Ray (issue 15)"),
 )
 
 

@@ -193,3 +193,41 @@ def test_run_cells_keeps_the_cells_order_on_every_backend():
         assert list(run_cells(posixpath.basename, cells, 2, backend)) == [str(i) for i in range(7)]
     with pytest.raises(ValueError, match="backend"):
         list(run_cells(posixpath.basename, cells, 1, "dask"))
+
+
+def test_backends_masks_only_the_clock_and_finds_a_real_difference(tmp_path):
+    """``benchmarks.backends`` compares two runs' reports with their timings masked: a
+    different fit time, 'Whole run' or cells at once agree; a different number elsewhere or
+    a different PNG does not."""
+    from benchmarks.backends import same_outputs
+
+    def report(folder, fit_s, ret, whole, png=b"png"):
+        folder.mkdir()
+        (folder / "report.md").write_text(
+            f"# T\n\nstarted 2026-12-18T0{whole}:00:00, finished x, commit abc\n\n"
+            f"Seeds 0..2, {whole} cell(s) at once. Whole run: {whole}00 s, {whole} cell(s) at "
+            "once, from commit abc.\n\n| method | return | fit s | k |\n|---|---|---|---|\n"
+            f"| NOPG-D | {ret} | {fit_s} | 13 |\n\n![plot](p.png)\n"
+        )
+        (folder / "p.png").write_bytes(png)
+        return folder
+
+    serial = report(tmp_path / "serial", "2.2 ± 0.1", "-498.3", 1)
+    assert same_outputs(serial, report(tmp_path / "ray", "2.9 ± 0.3", "-498.3", 2)) == (True, "")
+    same, why = same_outputs(serial, report(tmp_path / "other", "2.2 ± 0.1", "-498.4", 1))
+    assert not same and "report.md: '| NOPG-D | -498.3 |" in why and "-498.4" in why
+    same, why = same_outputs(serial, report(tmp_path / "img", "2.2 ± 0.1", "-498.3", 1, b"x"))
+    assert not same and "p.png" in why
+
+
+def test_backends_quick_mountaincar_agrees_between_serial_and_ray(tmp_path, monkeypatch):
+    """Both runs are real subprocesses (``make bench``'s way); their reports agree."""
+    from benchmarks import backends
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    out = tmp_path / "backends.md"
+    backends.main(["--quick", "--benches", "mountaincar", "--jobs", "2", "--out", str(out)])
+    rows = {line.split(" | ")[0]: line.split(" | ") for line in out.read_text().splitlines()
+            if line.startswith("| ")}  # fmt: skip
+    assert rows["| mountaincar"][4].strip(" |") == "yes", rows
+    assert float(rows["| mountaincar"][1]) > 0 and float(rows["| mountaincar"][2]) > 0
