@@ -27,10 +27,13 @@ from nopg_cli.tasks import get_task
 def mc_guide_policy(tmp_path_factory):
     """One scripted mountaincar demonstration, a short fit: a policy that fails somewhere
     (with the exact gradient: the default's policy on these data stays on its support in
-    the headless drives, which then test nothing)."""
+    the headless drives, which then test nothing). The model rates every policy near the
+    worst return here, so its gradient is about as small as a Krylov solve's tolerance:
+    with the exact LU the policy does not depend on how the preconditioner rounds (b712ba1
+    moved it from driving-then-leaving to never or always supported)."""
     task = get_task("mountaincar")
     demos = headless.in_memory(task, "script", 0, 0.25, episodes=1)
-    cfg = FitConfig(iterations=20, seed=0, gradient="exact")
+    cfg = FitConfig(iterations=20, seed=0, gradient="exact", solver="direct")
     pf, _ = run_fit(demos, task, cfg, progress=False)
     path = save_policy(tmp_path_factory.mktemp("guide") / "p.pt", pf)
     return path, load_policy(path), task
