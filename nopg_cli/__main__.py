@@ -24,7 +24,7 @@ def _early(signum: int, frame: FrameType | None) -> None:
 def run() -> None:
     signal.signal(signal.SIGINT, _early)
     signal.signal(signal.SIGTERM, _early)
-    from nopg_cli import cli
+    from nopg_cli import cli, interrupts
 
     if _EARLY:  # the SystemExit was lost inside an import (``nopg_cli.interrupts``)
         _exit_now(130)
@@ -33,7 +33,7 @@ def run() -> None:
     try:
         cli.main()
     except SystemExit as e:
-        if cli.INTERRUPTS:
+        if interrupts.RECEIVED:  # the command's handler turned a signal into its exit
             _exit_now(e.code)
         raise
 

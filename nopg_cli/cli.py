@@ -117,10 +117,6 @@ def main() -> None:
         signal.signal(signal.SIGINT, interrupts.handler)
 
 
-# The signals turned into KeyboardInterrupt in this process (``__main__`` reads it).
-INTERRUPTS = interrupts.RECEIVED
-
-
 SOURCES = ("keyboard", "script", "random", "grid")
 
 

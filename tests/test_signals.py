@@ -224,8 +224,8 @@ def test_an_exit_after_a_handled_interrupt_keeps_its_status_and_output(tmp_path)
     ``__main__._exit_now``): the status is the command's and what it printed is flushed."""
     code = (
         "import sys\n"
-        "import nopg_cli.cli as cli\n"
-        "cli.INTERRUPTS.append(15)\n"
+        "from nopg_cli import interrupts\n"
+        "interrupts.RECEIVED.append(15)\n"
         "sys.argv = ['nopg', '--version']\n"
         "from nopg_cli.__main__ import run\n"
         "run()\n"
