@@ -127,9 +127,10 @@ def atomic_target(path: str | Path, *, hold_signals: bool = True) -> Iterator[Pa
 
 
 def write_serialised(path: str | Path, data: bytes | memoryview) -> None:
-    """Write ``data``, an archive torch serialised in memory, to ``path``. torch's zip
-    writers, given a file, turn a full disk into an internal "unexpected pos" error (and
-    pt2's into a C++ abort when its destructor runs); our own write raises the OSError
-    (ENOSPC) that names the problem."""
+    """Write ``data``, a file serialised in memory (a torch archive, an ONNX model), to
+    ``path``. torch's zip writers, given a file, turn a full disk into an internal
+    "unexpected pos" error (and pt2's into a C++ abort when its destructor runs), and
+    onnx's own save was never converted; our own write raises the OSError (ENOSPC) that
+    names the problem."""
     with open(path, "wb") as fh:
         fh.write(data)

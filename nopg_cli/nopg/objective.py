@@ -602,12 +602,12 @@ def leaking_rows(model: Model, act_next: Tensor, prefix: int | None = None) -> T
     # The margin keeps rows whose bound clears log τ only within rounding (float32 sums of
     # 16 and of 128 terms round differently, by a step that grows with |log τ|) on the
     # exact path.
-    margin = LEAK_MARGIN + 1e-5 * abs(sup.log_tau)
+    clear = sup.log_tau + (LEAK_MARGIN + 1e-5 * abs(sup.log_tau))  # log τ + the margin
     out = []
     for b in row_blocks(n, z * p):
         lg = action_logits(log_psi[b, :p], nbr[b, :p], act_next[b], sup.h)  # (m, Z, p)
         by = _density_shift(model, b, lg)
-        above = sup.log_tau + margin if by is None else (sup.log_tau + margin) - by.unsqueeze(2)
+        above = clear if by is None else clear - by.unsqueeze(2)
         mass = (lg - above).exp_().sum(2)  # (m, Z): d / (τ e^margin) over the prefix
         out.append(torch.nonzero((~(mass >= 1.0)).any(1)).squeeze(1) + b.start)
     if not out:
