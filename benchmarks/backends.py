@@ -75,8 +75,8 @@ def masked(text: str) -> str:
                     clock_cols = {i for i, c in enumerate(stripped) if c in TIMING_COLUMNS}
                 cells = ["(masked)" if i in clock_cols else c for i, c in enumerate(cells)]
                 line = "|" + "|".join(cells) + "|"
-        else:
-            clock_cols = set() if not line.strip() else clock_cols
+        elif not line.strip():  # a table ends at a blank line
+            clock_cols = set()
         out.append(line)
     return "\n".join(out)
 
@@ -149,9 +149,9 @@ def main(argv: list[str] | None = None) -> None:
         f"Each report run twice from a cold process: serial (`--backend pool --jobs 1`) and "
         f"on a local Ray with {args.jobs} CPUs (`--backend ray --jobs {args.jobs}`)"
         f"{', each with --quick' if args.quick else ''}; wall seconds from start to exit. "
-        "'same results': the reports equal once the machine line, the 'Whole run' sentence "
-        "and the `fit s` columns are masked, and the PNGs equal byte for byte.\n\n"
-        + table(["report", "serial s", "Ray s", "speed-up", "same results"], rows)
+        "'same results': the reports equal once the machine line, the 'Whole run' sentence, "
+        "'N cell(s) at once' and the `fit s` columns are masked, and the PNGs equal byte for "
+        "byte.\n\n" + table(["report", "serial s", "Ray s", "speed-up", "same results"], rows)
     )
     write_report(args.out, "Cell benchmarks: serial against Ray", body)
 
