@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for label, *case in QUICK if args.quick else CASES:
         n, k, log = systems(*case)  # type: ignore[arg-type]
-        sizes = BIG_SIZES if args.quick or n > 50_000 else SIZES
+        sizes: tuple[int, ...] = BIG_SIZES if args.quick or n > 50_000 else SIZES
         sizes = tuple(sorted({*sizes, skeleton_size(k)}))  # the default is always a row
         runs: dict[int, list[dict[str, float]]] = {m: [] for m in sizes}
         for _ in range(1 if args.quick or n > 50_000 else REPEATS):
