@@ -496,8 +496,11 @@ class Draws:
     def __call__(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         if not self.z:
             return None, None
+        # Drawn in float32, computed with in float64: torch's vectorised normal sampler is
+        # float32's only (10⁴ × 15 draws: 0.6 ms against 3.2 ms), and η's own rounding at
+        # 1e-7 is far below the Monte-Carlo error of 15 draws.
         return tuple(  # type: ignore[return-value]
-            torch.randn(s, generator=self.gen, dtype=DTYPE) for s in self.shapes
+            torch.randn(s, generator=self.gen, dtype=torch.float32).to(DTYPE) for s in self.shapes
         )
 
 
