@@ -304,7 +304,7 @@ def test_contracted_pull_has_the_per_draw_gradient(draws):
     model = setup_model(S, A, R, S2, T, mu0, np.array([0.7, 0.9]), h_a, 0.9, K=12)
     net = make_policy("s", S, np.full(2, -2.0), np.full(2, 2.0), seed=3)
     gen = torch.Generator().manual_seed(2)
-    z = {"one": 1, "close-float32": 2}.get(draws, 4)
+    z = {"one": 1, "close-float32": 2, "spread": 3}.get(draws, 4)  # 3: 1/Z is inexact
     eta = torch.randn((30, z, 2), generator=gen, dtype=F64)
     if draws == "alike":
         eta = eta[:, :1].expand(30, z, 2).contiguous()
@@ -323,9 +323,11 @@ def test_contracted_pull_has_the_per_draw_gradient(draws):
         return ev.j_hat, torch.autograd.grad(ev.surrogate, params)
 
     (j_ref, ref), (j_fast, fast) = grads(False), grads(True)
-    assert j_fast == j_ref  # the rows and the solve are the same either way
-    assert max(float(r.abs().max()) for r in ref) > 0
+    # The same rows but for rounding: with the draws' noise, ε comes out of the moments'
+    # product instead of a mean over the draws.
     tol = 1e-4 if draws == "close-float32" else 1e-9
+    assert j_fast == pytest.approx(j_ref, rel=tol)
+    assert max(float(r.abs().max()) for r in ref) > 0
     for f, r in zip(fast, ref, strict=True):
         torch.testing.assert_close(f, r, rtol=tol, atol=tol * float(r.abs().max()) + 1e-15)
 

@@ -444,7 +444,8 @@ class DrawMoments:
     that no second pass over (n, Z, K) follows the solve (``contracted_pull``).
 
     eps (n, K) the mean of the draws' softmaxes (the rows before truncation, 0 at terminal
-    rows); moments (n, 3 dA, K) Σ_z s_zj · [ā_z, η_z, η_z ā_z] (``draw_moments``); eta
+    rows); moments (n, 3 dA + 1, K) Σ_z s_zj · [ā_z, η_z, η_z ā_z, 1/Z] (``draw_moments``;
+    its last row is the rows' ε before the terminal rows are zeroed); eta
     (n, Z, dA) as the policy drew them (float64); centred (n, K, dA) the candidates' actions
     less their row mean.
     """
@@ -462,17 +463,20 @@ def mean_actions(s: Tensor, nbr: Tensor) -> Tensor:
 
 
 def draw_moments(s: Tensor, centred: Tensor, eta: Tensor, out: Tensor | None = None) -> Tensor:
-    """Σ_z s_zj · [ā_z, η_z, η_z ā_z] over the Z draws, (m, 3 dA, K).
+    """Σ_z s_zj · [ā_z, η_z, η_z ā_z, 1/Z] over the Z draws, (m, 3 dA + 1, K).
 
     s: (m, Z, K) the draws' softmaxes; centred: (m, K, dA) the candidates' actions less
     their row mean (as ``stochastic_pull``: float32 keeps the differences); eta: (m, Z, dA)
-    the draws' noise; out: where to write, e.g. the rows' slice of the whole (n, 3 dA, K).
-    ā_z = Σ_j s_zj a_j is draw z's softmax mean action. At 10⁴ rows
-    (Z = 15, K = 128, dA = 1) an elementwise sum over K takes 7 ms against a ``bmm``'s 18,
-    and the product over the draws as (3 dA × Z)(Z × K) 12 ms against (K × Z)(Z × 3 dA)'s 51.
+    the draws' noise; out: where to write, e.g. the rows' slice of the whole (n, 3 dA + 1, K).
+    ā_z = Σ_j s_zj a_j is draw z's softmax mean action; the last row is ε, the mean of the
+    draws' softmaxes (Eq. 46), which the same product gives for one more row instead of a
+    pass of its own over s. At 10⁴ rows (Z = 15, K = 128, dA = 1) an elementwise sum over K
+    takes 7 ms against a ``bmm``'s 18, and the product over the draws as (3 dA × Z)(Z × K)
+    12 ms against (K × Z)(Z × 3 dA)'s 51.
     """
     abar = mean_actions(s, centred)
-    w = torch.cat([abar, eta, eta * abar], dim=2)  # (m, Z, 3 dA)
+    mean = torch.full_like(eta[:, :, :1], 1.0 / s.shape[1])
+    w = torch.cat([abar, eta, eta * abar, mean], dim=2)  # (m, Z, 3 dA + 1)
     return torch.bmm(w.transpose(1, 2), s, out=out)
 
 

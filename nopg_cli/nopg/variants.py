@@ -147,14 +147,16 @@ class Stochastic:
         if eta is not None:
             nbr = model.nbr_actions_next
             centred = nbr - nbr.mean(dim=1, keepdim=True)
-            moments = torch.empty((n, 3 * dA, K), dtype=act_next.dtype, device=act_next.device)
+            moments = torch.empty((n, 3 * dA + 1, K), dtype=act_next.dtype, device=act_next.device)
             draws = DrawMoments(eps=eps, moments=moments, eta=eta, centred=centred)
         for b in row_blocks(n, Z * K):  # ε = mean of the draws' softmaxes (Eq. 46)
             s = draw_softmax(model, act_next, b)
-            eps[b] = s.mean(1)
-            if draws is not None:
+            if draws is None:
+                eps[b] = s.mean(1)
+            else:  # ε comes with the moments, as their last row
                 eta_b = draws.eta[b].to(s.dtype)
-                draw_moments(s, draws.centred[b], eta_b, out=draws.moments[b])
+                mo = draw_moments(s, draws.centred[b], eta_b, out=draws.moments[b])
+                eps[b] = mo[:, 3 * dA]
         terminal = torch.nonzero(model.terminal).squeeze(1)
         eps.index_fill_(0, terminal, 0.0)  # transition_rows
         vals, pos, mass = renormalised_top(eps, k, selection)
