@@ -481,15 +481,6 @@ def test_warm_starts_extrapolate_smooth_paths():
     np.testing.assert_allclose(mu, path[4][1])
 
 
-def test_by_halves_equals_one_call():
-    from nopg_cli.nopg.threads import by_halves
-
-    rows = np.random.default_rng(0).normal(size=(5_001, 16))
-    np.testing.assert_array_equal(
-        by_halves(lambda x: np.argsort(x, axis=1), rows), np.argsort(rows, axis=1)
-    )
-
-
 def test_skeleton_keeps_the_largest_entries_renormalised():
     from nopg_cli.nopg.solve import skeleton
 
@@ -599,20 +590,20 @@ def test_worker_thread_survives_a_fork():
     was not copied: the trust benchmark's quick run hung in CI without this."""
     import multiprocessing as mp
 
-    from nopg_cli.nopg.threads import by_halves, worker
+    from nopg_cli.nopg.threads import worker
 
     assert worker().submit(int, "7").result() == 7  # the parent's thread exists now
     ctx = mp.get_context("fork")
     with ctx.Pool(1) as pool:
-        out = pool.apply_async(_halves_in_child).get(timeout=60)
+        out = pool.apply_async(_doubled_in_child).get(timeout=60)
     np.testing.assert_array_equal(out, np.arange(5000) * 2)
-    assert by_halves(lambda r: r * 2, np.arange(5000)).shape == (5000,)
+    assert worker().submit(int, "8").result() == 8
 
 
-def _halves_in_child() -> np.ndarray:
-    from nopg_cli.nopg.threads import by_halves
+def _doubled_in_child() -> np.ndarray:
+    from nopg_cli.nopg.threads import worker
 
-    return by_halves(lambda r: r * 2, np.arange(5000))
+    return worker().submit(lambda r: r * 2, np.arange(5000)).result()
 
 
 @given(
@@ -624,7 +615,8 @@ def _halves_in_child() -> np.ndarray:
 def test_a_carried_selection_is_always_the_top_k(m, K, data):
     """``Selection`` reuses a row's previous top k only while it is still the top k: over a
     sequence of small moves, a k change and NaN rows, its set equals a fresh selection's
-    (scores without ties, so the top k is unique)."""
+    (scores without ties, so the top k is unique), a NaN counted as the largest score
+    wherever it falls, so that the row's values show it."""
     from nopg_cli.nopg.sparse import Selection, top_positions
 
     seed = data.draw(st.integers(0, 2**16))
@@ -635,10 +627,14 @@ def test_a_carried_selection_is_always_the_top_k(m, K, data):
     for step in range(6):
         if step == 3:
             k = data.draw(st.integers(1, K - 1))
-        if step == 4:
-            scores[0, 0] = float("nan")
+        if step == 4:  # one NaN among a row's kept scores, one among another's dropped
+            scores[0, sel.kept[0, 0]] = float("nan")
+            if m > 1:
+                dropped = [j for j in range(K) if j not in set(sel.kept[m - 1].tolist())]
+                scores[m - 1, dropped[0]] = float("nan")
         got = torch.sort(sel.top(scores, k), 1).values
         fresh = torch.sort(top_positions(scores, k), 1).values
-        finite = torch.isfinite(scores).all(1)
-        assert torch.equal(got[finite], fresh[finite])
+        assert torch.equal(got, fresh)
+        nan_rows = torch.isnan(scores).any(1)
+        assert bool(torch.isnan(torch.gather(scores, 1, got)).any(1)[nan_rows].all())
         scores = scores + 0.05 * torch.randn((m, K), generator=gen)  # most rows keep their set

@@ -2,21 +2,17 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import Tensor
-
-from nopg_cli.nopg.threads import by_halves
 
 
 def top_positions(scores: Tensor, k: int, selection: Selection | None = None) -> Tensor:
     """(m, k) positions of each row's ``k`` largest scores (m, K), in no particular order.
 
-    Not differentiable (a selection). On the CPU numpy's introselect is 2–3× faster than
-    ``torch.topk`` for the k ≈ K/2…K these rows keep (10⁵ × 128: 72 ms against 190 ms), and
-    it runs on two threads, half the rows each (35 ms). ``selection``: the fit's
-    ``Selection``, which reuses the previous update's choice in the rows where it is still
-    the top k (the same set: only the order of a row's entries can differ).
+    Not differentiable (a selection); a NaN counts as the largest score, so the row's
+    values show it. ``selection``: the fit's ``Selection``, which reuses the previous
+    update's choice in the rows where it is still the top k (the same set: only the order
+    of a row's entries can differ).
     """
     K = scores.shape[1]
     if k >= K:
@@ -25,47 +21,48 @@ def top_positions(scores: Tensor, k: int, selection: Selection | None = None) ->
         return torch.topk(scores.detach(), k, dim=1, sorted=False).indices
     if selection is not None:
         return selection.top(scores.detach(), k)
-    return partition(scores.detach(), k)[:, K - k :]
+    return fresh_top(scores.detach(), k)
 
 
-def partition(scores: Tensor, k: int) -> Tensor:
-    """(m, K) positions per row, the K − k smallest scores first and the k largest last.
-    CPU only."""
-    K = scores.shape[1]
+def fresh_top(scores: Tensor, k: int) -> Tensor:
+    """(m, k) positions of each row's k largest of its K scores, chosen anew.
 
-    def split(rows: np.ndarray) -> np.ndarray:
-        return np.argpartition(rows, K - k, axis=1)
-
-    part = by_halves(split, scores.numpy())  # stacking the halves makes it contiguous
-    return torch.from_numpy(np.ascontiguousarray(part)).to(torch.int64)
+    torch's top-k, on torch's own threads. Alone, numpy's introselect on two threads (half
+    the rows each) is as fast or faster (4 500 × 128, k = 91: 3.2 ms against 3.8), but in a
+    fit it follows torch's work, whose OpenMP threads still spin on the second core for a
+    while after it (5.9 ms against 3.8 after a torch reduction), and a same-process A/B of
+    fits at 10⁴ rows read 41.7 → 38.2 ms per NOPG-D update and 83.0 → 80.2 for NOPG-S.
+    """
+    return torch.topk(scores, k, dim=1, sorted=False).indices
 
 
 class Selection:
     """The fit's top-k choice per row, carried from one update to the next: the policy moves
     a little per update, and 8 in 10 rows keep their top-k set (pendulum, 10⁴ random
-    samples), so only the others are partitioned again. A row keeps its previous choice
-    iff its smallest kept score is ≥ its largest dropped one, so the set is always the top
-    k (ties aside) and only the order of the entries within a row depends on the history."""
+    samples), so only the others are chosen again. A row keeps its previous choice iff
+    exactly K − k of its scores lie below its smallest kept one, so the set is always the
+    top k (a tie at the boundary, or a NaN anywhere in the row, sends it to a fresh choice)
+    and only the order of the entries within a row depends on the history."""
 
     def __init__(self) -> None:
-        self.part: Tensor | None = None  # (m, K): dropped positions first, kept last
-        self.k = 0
+        self.kept: Tensor | None = None  # (m, k) positions
 
     def top(self, scores: Tensor, k: int) -> Tensor:
         m, K = scores.shape
-        part = self.part
-        if part is None or part.shape != (m, K) or self.k != k:
-            part = partition(scores, k)
+        kept = self.kept
+        if kept is None or kept.shape != (m, k):
+            kept = fresh_top(scores, k)
         else:
-            kept_min = torch.gather(scores, 1, part[:, K - k :]).amin(1)
-            dropped_max = torch.gather(scores, 1, part[:, : K - k]).amax(1)
-            # NaN scores compare False either way: such rows are partitioned again too.
-            stale = torch.nonzero(~(dropped_max <= kept_min)).squeeze(1)
-            if len(stale):
-                part = part.clone()
-                part[stale] = partition(scores[stale], k)
-        self.part, self.k = part, k
-        return part[:, K - k :]
+            # One comparison pass instead of gathering the dropped scores: NaN compares
+            # False, so a NaN among the kept (the minimum is NaN) or the dropped scores
+            # leaves fewer than K − k below.
+            kept_min = torch.gather(scores, 1, kept).amin(1, keepdim=True)
+            below = (scores < kept_min).sum(1)
+            stale = torch.nonzero(below != K - k).squeeze(1)
+            if len(stale):  # out of place: the previous update's positions stay as they were
+                kept = kept.index_copy(0, stale, fresh_top(scores[stale], k))
+        self.kept = kept
+        return kept
 
 
 def renormalised_top(
