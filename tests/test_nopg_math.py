@@ -624,15 +624,17 @@ def test_a_carried_selection_is_always_the_top_k(m, K, data):
     k = data.draw(st.integers(1, K - 1))
     sel = Selection()
     scores = torch.randn((m, K), generator=gen)
+    chosen = torch.empty(0)
     for step in range(6):
         if step == 3:
             k = data.draw(st.integers(1, K - 1))
-        if step == 4:  # one NaN among a row's kept scores, one among another's dropped
-            scores[0, sel.kept[0, 0]] = float("nan")
+        if step == 4:  # a NaN among one row's kept scores and one among another's dropped
+            scores[0, chosen[0, 0]] = float("nan")
             if m > 1:
-                dropped = [j for j in range(K) if j not in set(sel.kept[m - 1].tolist())]
-                scores[m - 1, dropped[0]] = float("nan")
-        got = torch.sort(sel.top(scores, k), 1).values
+                kept = set(chosen[m - 1].tolist())
+                scores[m - 1, next(j for j in range(K) if j not in kept)] = float("nan")
+        chosen = sel.top(scores, k)
+        got = torch.sort(chosen, 1).values
         fresh = torch.sort(top_positions(scores, k), 1).values
         assert torch.equal(got, fresh)
         nan_rows = torch.isnan(scores).any(1)

@@ -30,8 +30,7 @@ def fresh_top(scores: Tensor, k: int) -> Tensor:
     torch's top-k, on torch's own threads. Alone, numpy's introselect on two threads (half
     the rows each) is as fast or faster (4 500 × 128, k = 91: 3.2 ms against 3.8), but in a
     fit it follows torch's work, whose OpenMP threads still spin on the second core for a
-    while after it (5.9 ms against 3.8 after a torch reduction), and a same-process A/B of
-    fits at 10⁴ rows read 41.7 → 38.2 ms per NOPG-D update and 83.0 → 80.2 for NOPG-S.
+    while after it (5.9 ms against 3.8 after a torch reduction).
     """
     return torch.topk(scores, k, dim=1, sorted=False).indices
 
@@ -42,7 +41,12 @@ class Selection:
     samples), so only the others are chosen again. A row keeps its previous choice iff
     exactly K − k of its scores lie below its smallest kept one, so the set is always the
     top k (a tie at the boundary, or a NaN anywhere in the row, sends it to a fresh choice)
-    and only the order of the entries within a row depends on the history."""
+    and only the order of the entries within a row depends on the history.
+
+    The positions ``top`` returns are the selection's own (m, k) array, which the next call
+    rewrites in place (a fresh 10⁵ × 124 copy each update cost ~40 ms, most of it page
+    faults): a caller uses them before the next update.
+    """
 
     def __init__(self) -> None:
         self.kept: Tensor | None = None  # (m, k) positions
@@ -53,14 +57,15 @@ class Selection:
         if kept is None or kept.shape != (m, k):
             kept = fresh_top(scores, k)
         else:
-            # One comparison pass instead of gathering the dropped scores: NaN compares
-            # False, so a NaN among the kept (the minimum is NaN) or the dropped scores
-            # leaves fewer than K − k below.
+            # One comparison pass instead of keeping and gathering the dropped positions
+            # (whose complement costs more to build than the pass): NaN compares False, so a
+            # NaN among the kept (their minimum is NaN) or the dropped scores leaves fewer
+            # than K − k below. An int32 count: summing the booleans into int64 took 2×.
             kept_min = torch.gather(scores, 1, kept).amin(1, keepdim=True)
-            below = (scores < kept_min).sum(1)
+            below = (scores < kept_min).sum(1, dtype=torch.int32)
             stale = torch.nonzero(below != K - k).squeeze(1)
-            if len(stale):  # out of place: the previous update's positions stay as they were
-                kept = kept.index_copy(0, stale, fresh_top(scores[stale], k))
+            if len(stale):
+                kept.index_copy_(0, stale, fresh_top(scores[stale], k))
         self.kept = kept
         return kept
 
