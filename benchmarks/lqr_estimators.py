@@ -139,7 +139,8 @@ def make_dataset(seed: int, variant: str) -> Dataset:
     prepare_s = time.perf_counter() - t0
     eta_next = eta0 = None
     if variant == "s":
-        gen = torch.Generator().manual_seed(seed + 1)  # as fit.Draws
+        # Seeded as fit.Draws, which since c5ab0d2 draws in float32: another stream.
+        gen = torch.Generator().manual_seed(seed + 1)
         eta_next = torch.randn((demos.n, cfg.mc_policy, 2), generator=gen, dtype=DTYPE)
         eta0 = torch.randn((len(prep.mu0_states), cfg.mc_policy, 2), generator=gen, dtype=DTYPE)
     return Dataset(demos, time_index(demos), prep, prepare_s, eta_next, eta0)

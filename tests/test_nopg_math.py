@@ -606,6 +606,27 @@ def _doubled_in_child() -> np.ndarray:
     return worker().submit(lambda r: r * 2, np.arange(5000)).result()
 
 
+def test_a_carried_selection_of_rows_tied_at_the_boundary_is_a_top_k():
+    """Rows whose k-th and (k+1)-th scores tie (all zeros, as NOPG-S's terminal rows; a few
+    non-zero weights and the rest underflowed to 0) get a top k on every call, and an untied
+    row keeps its choice beside them."""
+    from nopg_cli.nopg.sparse import Selection
+
+    scores = torch.tensor(
+        [[0.0] * 6, [5.0, 4.0, 0.0, 0.0, 0.0, 0.0], [3.0, 1.0, 2.0, 0.0, 5.0, 4.0]]
+    )
+    sel = Selection()
+    for step in range(3):
+        got = sel.top(scores, 3).clone()
+        vals = torch.gather(scores, 1, got)
+        dropped = [[j for j in range(6) if j not in set(row.tolist())] for row in got]
+        assert bool((torch.gather(scores, 1, torch.tensor(dropped)).amax(1) <= vals.amin(1)).all())
+        assert set(got[1].tolist()) >= {0, 1}
+        assert set(got[2].tolist()) == ({0, 4, 5} if step < 2 else {3, 4, 5})
+        if step == 1:
+            scores[2, 3] = 9.0  # a dropped score now beats a kept one
+
+
 @given(
     m=st.integers(1, 3000),
     K=st.integers(2, 40),

@@ -470,9 +470,10 @@ def draw_moments(s: Tensor, centred: Tensor, eta: Tensor, out: Tensor | None = N
     the draws' noise; out: where to write, e.g. the rows' slice of the whole (n, 3 dA + 1, K).
     ā_z = Σ_j s_zj a_j is draw z's softmax mean action; the last row is ε, the mean of the
     draws' softmaxes (Eq. 46), which the same product gives for one more row instead of a
-    pass of its own over s. At 10⁴ rows (Z = 15, K = 128, dA = 1) an elementwise sum over K
-    takes 7 ms against a ``bmm``'s 18, and the product over the draws as (3 dA × Z)(Z × K)
-    12 ms against (K × Z)(Z × 3 dA)'s 51.
+    pass of its own over s. At 10⁴ rows (Z = 15, K = 128, dA = 1; measured with the three
+    moment rows, before ε joined them) an elementwise sum over K takes 7 ms against a
+    ``bmm``'s 18, and the product over the draws as (3 dA × Z)(Z × K) 12 ms against
+    (K × Z)(Z × 3 dA)'s 51.
     """
     abar = mean_actions(s, centred)
     mean = torch.full_like(eta[:, :, :1], 1.0 / s.shape[1])

@@ -81,7 +81,7 @@ def skeleton(P: sp.csr_matrix, m: int) -> sp.csr_matrix:
         return P
     vals = P.data.reshape(n, k)
     # torch's top-k, not numpy's argpartition: for m ≈ k/6 it is 6× faster (10⁴ × 92,
-    # m = 15: 2 ms against 12.5), where for P̂'s own k ≈ K/2…K it is the slower one.
+    # m = 15: 2 ms against 12.5).
     pos = torch.from_numpy(vals).topk(m, dim=1, sorted=False).indices.numpy()
     # Flat indices into P's arrays: 4× faster than take_along_axis at 10⁴ × 91.
     flat = (pos + (np.arange(n, dtype=np.intp) * k)[:, None]).ravel()

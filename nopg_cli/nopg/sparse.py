@@ -27,10 +27,12 @@ def top_positions(scores: Tensor, k: int, selection: Selection | None = None) ->
 def fresh_top(scores: Tensor, k: int) -> Tensor:
     """(m, k) positions of each row's k largest of its K scores, chosen anew.
 
-    torch's top-k, on torch's own threads. Alone, numpy's introselect on two threads (half
-    the rows each) is as fast or faster (4 500 × 128, k = 91: 3.2 ms against 3.8), but in a
-    fit it follows torch's work, whose OpenMP threads still spin on the second core for a
-    while after it (5.9 ms against 3.8 after a torch reduction).
+    torch's top-k, on torch's own threads. On random scores alone numpy's introselect on two
+    threads (half the rows each) is about as fast (4 500 × 128, k = 91: 3.2 ms against 3.8),
+    but inside a fit, right after torch's work, it was 3× slower: 10⁴ pendulum rows, the
+    rows each update chooses again, 4.5 against 1.5 ms (NOPG-D, ~2 900 rows) and 6.2
+    against 2.4 ms (NOPG-S, ~4 450). Why was not pinned down; torch's OpenMP threads still
+    spinning on the second core is the likely suspect.
     """
     return torch.topk(scores, k, dim=1, sorted=False).indices
 
@@ -40,8 +42,11 @@ class Selection:
     a little per update, and 8 in 10 rows keep their top-k set (pendulum, 10⁴ random
     samples), so only the others are chosen again. A row keeps its previous choice iff
     exactly K − k of its scores lie below its smallest kept one, so the set is always the
-    top k (a tie at the boundary, or a NaN anywhere in the row, sends it to a fresh choice)
-    and only the order of the entries within a row depends on the history.
+    top k and only the order of the entries within a row depends on the history. A NaN
+    anywhere in the row, or a tie at the boundary, sends it to a fresh choice: ties are
+    rows of zeros (NOPG-S's terminal rows, weights underflowed in float32), few enough that
+    choosing them again is cheaper than a second, tie-aware test of every row that fails
+    this one (10⁴ pendulum rows, NOPG-S: 5.3 against 6.5 ms per selection).
 
     The positions ``top`` returns are the selection's own (m, k) array, which the next call
     rewrites in place (a fresh 10⁵ × 124 copy each update cost ~40 ms, most of it page
