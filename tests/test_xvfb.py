@@ -33,16 +33,26 @@ def _require_tools() -> None:
         )
 
 
-def _wait(what: str, check, timeout: float = 60.0):
-    """Poll ``check`` until it returns something truthy; a guard, not a timing assertion."""
+def _wait(what: str, check, timeout: float = 60.0, detail=lambda: ""):
+    """Poll ``check`` until it returns something truthy; a guard, not a timing assertion.
+    ``detail()`` is added to the failure (e.g. what a subprocess printed)."""
     deadline = time.monotonic() + timeout
     while True:
         value = check()
         if value:
             return value
         if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}", pytrace=False)
+            pytest.fail(f"timed out waiting for {what}{detail()}", pytrace=False)
         time.sleep(0.05)
+
+
+def _output_of(proc: subprocess.Popen) -> str:
+    """What ``proc`` printed, after stopping it if it still runs (for a failure message)."""
+    if proc.poll() is None:
+        proc.kill()
+    out, err = proc.communicate()
+    text = (out or b"").decode(errors="replace") + (err or b"").decode(errors="replace")
+    return f" (the recorder {'exited with ' + str(proc.returncode)}; it printed: {text[-3000:]!r})"
 
 
 @pytest.fixture
@@ -90,10 +100,13 @@ def _find_window(display: str, title: str) -> str:
 
 def _focus_recorder(display: str, proc: subprocess.Popen) -> str:
     """Wait for the recorder's window, then give it the keyboard; returns its id."""
-    window = _wait(
-        f"a window titled {WINDOW_TITLE!r}",
-        lambda: proc.poll() is None and _find_window(display, WINDOW_TITLE),
-    )
+
+    def shown():
+        if proc.poll() is not None:  # it will not open one now: say why at once
+            pytest.fail(f"the recorder stopped before its window opened{_output_of(proc)}")
+        return _find_window(display, WINDOW_TITLE)
+
+    window = _wait(f"a window titled {WINDOW_TITLE!r}", shown, detail=lambda: _output_of(proc))
     # No window manager under Xvfb: put the pointer in the window and give it focus, so
     # xdotool's real (XTEST) key events reach it.
     _xdotool(display, "mousemove", "--window", window, "100", "100")
