@@ -52,7 +52,7 @@ def _output_of(proc: subprocess.Popen) -> str:
         proc.kill()
     out, err = proc.communicate()
     text = (out or b"").decode(errors="replace") + (err or b"").decode(errors="replace")
-    return f" (the recorder {'exited with ' + str(proc.returncode)}; it printed: {text[-3000:]!r})"
+    return f" (the recorder's exit status {proc.returncode}; it printed: {text[-3000:]!r})"
 
 
 @pytest.fixture

@@ -17,9 +17,7 @@ def top_positions(scores: Tensor, k: int, selection: Selection | None = None) ->
     K = scores.shape[1]
     if k >= K:
         return torch.arange(K, device=scores.device).expand(scores.shape[0], K)
-    if scores.device.type != "cpu":
-        return torch.topk(scores.detach(), k, dim=1, sorted=False).indices
-    if selection is not None:
+    if selection is not None and scores.device.type == "cpu":  # as measured: CPU fits only
         return selection.top(scores.detach(), k)
     return fresh_top(scores.detach(), k)
 
