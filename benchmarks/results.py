@@ -29,7 +29,7 @@ SECTIONS = (
     ("mountaincar", "5. MountainCar, suboptimal demonstrations (Fig. 11, 13)"),
     ("speed", "6. Speed and scale (NOPG-D)"),
     ("speed_s", "7. Speed and scale (NOPG-S)"),
-    ("trust", "8. Trust: working controllers and honest warnings (default, Eq. 34, rival)"),
+    ("trust", "8. Trust: working controllers and honest warnings (default, Eq. 34)"),
     (
         "trust_candidate_a",
         "9. Trust, a dropped candidate: cloned start, CV's support kernel, "
@@ -93,6 +93,10 @@ SECTIONS = (
         "39. Trust, a candidate not adopted: a wider action kernel on noise-free keyboard demos",
     ),
     ("backends", "40. Cell benchmarks: serial against Ray (issue 15)"),
+    (
+        "trust_exact",
+        "41. Trust, the exact gradient (the default before 409d8c4) and the rival Eq. 34 fit",
+    ),
 )
 
 
