@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import time
 from collections import Counter
@@ -176,6 +177,15 @@ def run_cell(args: tuple[Case, int, str, int]) -> dict:
     }
 
 
+NUMBER = re.compile(r"-?\d+(?:\.\d+)?")
+
+
+def warning_kind(warning: str) -> str:
+    """A ``fit`` warning's kind, to count alike ones together: its first clause with every
+    number as N ("the task's start states lie N state bandwidths")."""
+    return re.split(r"[:,;(]", NUMBER.sub("N", warning), maxsplit=1)[0].strip()
+
+
 def flagged(rs: list[dict]) -> str:
     fit = sum(r["fit_flag"] for r in rs)
     anyf = sum(r["fit_flag"] or r["eval_flag"] for r in rs)
@@ -237,7 +247,7 @@ def report(rows: list[dict], settings: list[str], seeds: int, iterations: int) -
         bad = [r for r in rs if not r["works"]]
         ok = [r for r in rs if r["works"]]
         why = Counter(w for r in ok for w in r.get("eval_flags", []))
-        why.update(w.split(":")[0].split(",")[0][:48] for r in ok for w in r.get("fit_flags", []))
+        why.update(warning_kind(w) for r in ok for w in r.get("fit_flags", []))
         reasons = "; ".join(f"{w} ({c})" for w, c in why.most_common()) or "none"
         out.append(
             f"**{name}**, all cells: {len(ok)}/{len(rs)} work; failing policies flagged "
