@@ -4,6 +4,7 @@ the wall time of each run and whether the two reports agree once their clocks ar
 
     python -m benchmarks.backends                        # make bench's cell runs, twice (hours)
     python -m benchmarks.backends --benches mountaincar pendulum_grid
+    python -m benchmarks.backends --benches random_data:pendulum   # one of random_data's two
     python -m benchmarks.backends --quick                # each benchmark's --quick (minutes)
 
 Each run is a subprocess, timed from its start to its exit, as ``make bench`` runs it
@@ -52,6 +53,15 @@ RUNS = {
     "trust": (Run("trust"),),
     "guided": (Run("guided"),),
 }
+# A single report of a benchmark that writes several, as BENCH:ARG (random_data:pendulum):
+# one of random_data's two tasks takes up to 40 minutes both ways, both together an hour more.
+REPORTS = {
+    f"{bench}:{run.args[-1]}": (run,)
+    for bench, runs in RUNS.items()
+    if len(runs) > 1
+    for run in runs
+}
+SELECTABLE = {**RUNS, **REPORTS}
 HAS_PLOTS = {"pendulum_grid", "random_data", "mountaincar", "guided"}
 TIMING_COLUMNS = {"fit s"}
 WHOLE_RUN = re.compile(r"Whole run: .*?\.(?=\s|$)")
@@ -125,7 +135,7 @@ def timed(run: Run, backend: str, jobs: int, folder: Path, quick: bool) -> float
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--benches", nargs="+", choices=sorted(RUNS), default=list(RUNS))
+    p.add_argument("--benches", nargs="+", choices=sorted(SELECTABLE), default=list(RUNS))
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="Ray's CPUs")
     p.add_argument("--quick", action="store_true", help="each benchmark's --quick")
     p.add_argument("--out", type=Path, default=RESULTS / "backends.md")
@@ -135,7 +145,7 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         work = args.keep or Path(tmp)
         for bench in args.benches:
-            for run in RUNS[bench]:
+            for run in SELECTABLE[bench]:
                 key = re.sub(r"\W+", "_", run.name).strip("_")
                 serial = timed(run, "pool", 1, work / key / "serial", args.quick)
                 ray = timed(run, "ray", args.jobs, work / key / "ray", args.quick)

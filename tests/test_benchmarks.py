@@ -220,6 +220,30 @@ def test_backends_masks_only_the_clock_and_finds_a_real_difference(tmp_path):
     assert not same and "p.png" in why
 
 
+def test_backends_runs_one_report_of_a_benchmark_that_writes_two(tmp_path, monkeypatch):
+    """``--benches random_data:pendulum`` times pendulum's report alone, both ways; plain
+    ``random_data`` still times both tasks."""
+    from benchmarks import backends
+
+    calls = []
+
+    def fake_timed(run, backend, jobs, folder, quick):
+        calls.append((run.name, backend))
+        return 2.0 if backend == "pool" else 1.0
+
+    monkeypatch.setattr(backends, "timed", fake_timed)
+    monkeypatch.setattr(backends, "same_outputs", lambda a, b: (True, ""))
+    out = tmp_path / "backends.md"
+    backends.main(["--benches", "random_data:pendulum", "--out", str(out)])
+    assert calls == [("random_data (pendulum)", "pool"), ("random_data (pendulum)", "ray")]
+    assert "| random_data (pendulum) | 2 | 1 | 2.00× | yes |" in out.read_text()
+    calls.clear()
+    backends.main(["--benches", "random_data", "--out", str(out)])
+    assert [name for name, _ in calls[::2]] == ["random_data (cart-pole)", "random_data (pendulum)"]
+    with pytest.raises(SystemExit):
+        backends.main(["--benches", "random_data:mountaincar", "--out", str(out)])
+
+
 def test_backends_quick_mountaincar_agrees_between_serial_and_ray(tmp_path, monkeypatch):
     """Both runs are real subprocesses (``make bench``'s way); their reports agree."""
     from benchmarks import backends
