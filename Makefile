@@ -79,9 +79,10 @@ $(PEERS)/.installed: pyproject.toml constraints.txt
 	$(PEERS)/bin/python -m pip install --quiet -c constraints.txt -e . "d3rlpy==2.8.1" "gymnasium==1.0.0"
 	touch $@
 
-# CACHE=DIR keeps every finished cell there (benchmarks.cells.CellCache): a stopped run, or
-# one with more SEEDS, computes only the cells it lacks.
-CACHE ?=
+# Every finished cell is kept in CACHE (benchmarks.cells.CellCache; committed, since five
+# seeds take longer than one session): a stopped run, or one with more SEEDS, computes only
+# the cells it lacks. CACHE= runs every cell afresh.
+CACHE ?= benchmarks/cache/peers
 bench-peers: install peers-venv
 	SDL_VIDEODRIVER=dummy $(PEERS)/bin/python -m benchmarks.peers $(if $(SEEDS),--seeds $(SEEDS)) \
 		$(if $(CACHE),--cache $(CACHE))

@@ -25,7 +25,11 @@ the same process with the same code as ``benchmarks/trust.py``.
 a fingerprint of its recorded data, the library versions and the code it runs — all of
 ``nopg_cli`` and ``benchmarks/trust.py`` for NOPG-D, the evaluation's modules and this
 file's cell functions for the d3rlpy algorithms — so a run can be stopped and continued,
-or widened to more seeds, at the cost of only the cells it lacks.
+or widened to more seeds, at the cost of only the cells it lacks. Five seeds of every case
+take about four hours on 2 cores, longer than one working session, and a git-ignored cache
+is lost with its checkout: ``make bench-peers`` keeps its cells in ``benchmarks/cache/peers``,
+which is committed, so a run stopped in one session goes on in the next. A change to the
+code a cell runs makes its key miss, so a stale cell is never read.
 """
 
 from __future__ import annotations
@@ -253,7 +257,8 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _encode(r: dict) -> dict:
-    return {k: v for k, v in r.items() if k != "case"}  # the cell gives the case back
+    # The case as its label, so a stored cell reads on its own; the cell gives the case back.
+    return {**r, "case": label(r["case"])}
 
 
 def _decode(cell: tuple[Case, int, str, int], stored: dict) -> dict:

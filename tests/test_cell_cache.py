@@ -190,3 +190,20 @@ def test_a_failed_cell_on_ray_names_the_cell(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="Expecting") as failed:
         list(run_cached(json.loads, cells, keys, CellCache(tmp_path), jobs=1, backend="ray"))
     assert "in the benchmark cell '{\"x\"'" in failed.value.__notes__
+
+
+def test_a_stored_peers_cell_names_its_case_and_decodes_to_the_cell(tmp_path):
+    """The committed peers cache is read by people too: each file names its case by label;
+    reading it back gives the cell's own ``Case``, whatever the label says."""
+    from benchmarks import peers
+    from benchmarks.trust import CASES, label
+
+    cell = (CASES[3], 2, "BC", 3000)
+    result = {"case": CASES[3], "seed": 2, "method": "BC", "works": np.bool_(False),
+              "return": -500.0, "steps": 500.0, "fit_s": 12.5, "grad_steps": 3000}  # fmt: skip
+    cache = CellCache(tmp_path)
+    cache.put("k", peers._encode(result))
+    stored = json.loads((tmp_path / "k.json").read_text())
+    assert stored["case"] == label(CASES[3]) and stored["works"] is False
+    back = peers._decode(cell, cache.get("k") or {})
+    assert back == {**result, "works": False} and back["case"] is CASES[3]
