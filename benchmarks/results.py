@@ -97,6 +97,10 @@ SECTIONS = (
         "trust_exact",
         "41. Trust, the exact gradient (the default before 409d8c4) and the rival Eq. 34 fit",
     ),
+    (
+        "guided_serial",
+        "42. Guided recording, all experiments and arms (the serial half of its Ray timing)",
+    ),
 )
 
 
