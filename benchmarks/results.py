@@ -109,17 +109,19 @@ COMMIT = re.compile(r"\bcommit ([0-9a-f]{7,40})\b")
 
 def note(path: Path, report_text: str | None) -> str:
     """A hand-written note, labelled as such; flagged where the report it interprets was
-    rerun at another commit than the note names on its first line."""
+    rerun: none of the report's commits is the one the note names on its first line (a
+    report stitched from several runs names each run's commit, and a note written for any
+    one of them is current)."""
     if not path.is_file():
         return ""
     text = path.read_text().strip()
     first, _, body = text.partition("\n")
     wrote = COMMIT.search(first)
-    ran = COMMIT.search(report_text or "")
+    ran = COMMIT.findall(report_text or "")
     label = f"**Interpretation** (hand-written, `notes/{path.name}`, for the run at "
     label += f"commit {wrote.group(1)})" if wrote else "an unnamed commit)"
-    if wrote and ran and not ran.group(1).startswith(wrote.group(1)[:7]):
-        label += f" — **the tables above were rerun at commit {ran.group(1)}; reread this**"
+    if wrote and ran and not any(c[:7] == wrote.group(1)[:7] for c in ran):
+        label += f" — **the tables above were rerun at commit {ran[0]}; reread this**"
     return f"{label}:\n\n{body.strip()}\n"
 
 

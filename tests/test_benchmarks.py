@@ -85,6 +85,9 @@ def test_hand_written_notes_are_labelled_and_flagged_when_stale(tmp_path):
     assert "It works." in text and "reread this" not in text
     (reports / "pendulum_grid.md").write_text("# P\n\nfinished y, commit def5678, x86\n")
     assert "rerun at commit def5678; reread this" in results.build(reports, notes)
+    # A report stitched from two runs is current for a note on either of them.
+    (reports / "pendulum_grid.md").write_text("commit def5678\n\n## later\n\ncommit abc1234\n")
+    assert "reread this" not in results.build(reports, notes)
 
 
 def _run_or_show_why(cmd, **kwargs):
