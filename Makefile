@@ -47,9 +47,9 @@ demo: install
 
 # The thesis' experiments (benchmarks/results/*.md + PNGs, stitched into
 # benchmarks/RESULTS.md): about two and a half hours on 2 cores (the cell reports 2.1 h on
-# Ray, guided.py alone 76 minutes; benchmarks/results/backends.md). bench-quick is the smoke run. The cell benchmarks (experiment x size
-# x seed) run on a local Ray with this machine's cores (BACKEND=pool: a process pool;
-# RAY_ADDRESS=...: an existing cluster); SEEDS=10 gives the thesis' trial count. The timing
+# Ray, guided.py alone 76 minutes; benchmarks/results/backends.md). bench-quick is the smoke
+# run. The cell benchmarks (experiment x size x seed) run on a local Ray with this machine's
+# cores (BACKEND=pool: a process pool; RAY_ADDRESS=...: an existing cluster); SEEDS=10 gives the thesis' trial count. The timing
 # benchmarks run alone, one at a time.
 BACKEND ?= ray
 SEEDS ?=
