@@ -81,11 +81,11 @@ $(PEERS)/.installed: pyproject.toml constraints.txt
 
 # Every finished cell is kept in CACHE (benchmarks.cells.CellCache; committed, since five
 # seeds take longer than one session): a stopped run, or one with more SEEDS, computes only
-# the cells it lacks. CACHE= runs every cell afresh.
+# the cells it lacks. CACHE= runs every cell afresh; METHODS=NOPG-D,BC,... runs only those.
 CACHE ?= benchmarks/cache/peers
 bench-peers: install peers-venv
 	SDL_VIDEODRIVER=dummy $(PEERS)/bin/python -m benchmarks.peers $(if $(SEEDS),--seeds $(SEEDS)) \
-		$(if $(CACHE),--cache $(CACHE))
+		$(if $(CACHE),--cache $(CACHE)) $(if $(METHODS),--methods $(METHODS))
 	$(PY) -m benchmarks.results
 
 bench-quick: install

@@ -10,7 +10,9 @@ all balance 10⁴ steps). Every d3rlpy algorithm runs with its config's defaults
 setting each needs here: a ``MinMaxActionScaler`` on the task's action bounds (their actors
 end in tanh, so without it pendulum's ±2 and cart-pole's ±24 would be out of reach), and
 ``--steps`` gradient steps (default 3 000, as in the published table, where CQL already takes
-8 minutes a cell on one core; d3rlpy's own examples train for 10⁵–10⁶ on D4RL).
+14 minutes a cell on one torch thread, 25 with a second job beside it — 0.28 s a step,
+eight times IQL's: its conservative loss puts 10 sampled actions per state, from three
+sources, through both critics; d3rlpy's own examples train for 10⁵–10⁶ on D4RL).
 The transitions go in as d3rlpy's ``MDPDataset`` (observations, actions, rewards,
 terminals, timeouts): the same arrays a Minari export of the recording holds.
 
@@ -19,15 +21,17 @@ d3rlpy pins ``gymnasium==1.0.0``, so this runs in its own environment, ``.venv-p
 the same process with the same code as ``benchmarks/trust.py``.
 
     .venv-peers/bin/python -m benchmarks.peers [--quick] [--seeds N] [--steps N] [--out FILE]
-        [--cache DIR]
+        [--cache DIR] [--methods NOPG-D,BC,...] [--cached-only]
 
 ``--cache DIR`` keeps each finished cell (``benchmarks.cells.CellCache``), keyed by the cell,
 a fingerprint of its recorded data, the library versions and the code it runs — all of
 ``nopg_cli`` and ``benchmarks/trust.py`` for NOPG-D, the evaluation's modules and this
 file's cell functions for the d3rlpy algorithms — so a run can be stopped and continued,
 or widened to more seeds, at the cost of only the cells it lacks. Five seeds of every case
-take about four hours on 2 cores, longer than one working session, and a git-ignored cache
-is lost with its checkout: ``make bench-peers`` keeps its cells in ``benchmarks/cache/peers``,
+take about thirteen hours on 2 cores (CQL's 50 cells ten of them), longer than one working
+session — ``--methods`` runs some methods first, ``--cached-only`` writes the table from the
+cells stored so far and names the ones missing — and a git-ignored cache is lost with its
+checkout: ``make bench-peers`` keeps its cells in ``benchmarks/cache/peers``,
 which is committed, so a run stopped in one session goes on in the next. A change to the
 code a cell runs makes its key miss, so a stale cell is never read.
 """
@@ -52,6 +56,7 @@ from benchmarks.trust import CASES, QUICK_CASES, Case, case_demos, label, run_ce
 
 PEERS = ("BC", "TD3+BC", "IQL", "CQL")
 NOPG = "NOPG-D"
+METHODS = (NOPG, *PEERS)
 
 
 def make_peer(name: str, low: np.ndarray, high: np.ndarray, seed: int):
@@ -177,7 +182,8 @@ def report(rows: list[dict], cases: tuple[Case, ...], seeds: int, steps: int) ->
                 f"{fmt_ci(vals)} ({' / '.join(f'{v:.0f}' for v in vals)})",
                 f"{np.mean([r['fit_s'] for r in rs]):.0f}", rs[0]["grad_steps"],
             ])  # fmt: skip
-        verdicts.append(verdict(case, by, metric))
+        if by[NOPG] and any(by[m] for m in PEERS):  # a --methods run may hold only one side
+            verdicts.append(verdict(case, by, metric))
     header = ("case", "method", "works", "steps (mc) / return", "train s", "gradient steps")
     updates = next((r["grad_steps"] for r in rows if r["method"] == NOPG), 500)
     return (
@@ -219,7 +225,19 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--cases", default=None, help="comma-separated indices of trust's cases")
     p.add_argument("--out", type=Path, default=RESULTS / "peers.md")
     p.add_argument("--cache", type=Path, default=None, help="keep finished cells here")
+    p.add_argument(
+        "--methods", default=",".join(METHODS), help=f"comma-separated, of {', '.join(METHODS)}"
+    )
+    p.add_argument(
+        "--cached-only", action="store_true",
+        help="compute nothing: report the cells --cache holds and count the ones it lacks",
+    )  # fmt: skip
     args = p.parse_args(argv)
+    methods = tuple(m.strip() for m in args.methods.split(","))
+    if unknown := sorted(set(methods) - set(METHODS)):
+        p.error(f"--methods: unknown {', '.join(unknown)} (known: {', '.join(METHODS)})")
+    if args.cached_only and args.cache is None:
+        p.error("--cached-only needs --cache DIR")
     seeds = args.seeds or (1 if args.quick else 5)
     steps = args.steps or (200 if args.quick else 3000)
     cases = QUICK_CASES[:1] if args.quick else CASES
@@ -227,12 +245,18 @@ def main(argv: list[str] | None = None) -> None:
         cases = tuple(CASES[int(i)] for i in args.cases.split(","))
     updates = 20 if args.quick else 500
     cells = [(c, s, m, updates if m == NOPG else steps)
-             for c in cases for s in range(seeds) for m in (NOPG, *PEERS)]  # fmt: skip
+             for c in cases for s in range(seeds) for m in METHODS if m in methods]  # fmt: skip
     t0 = time.perf_counter()
     rows, reused = [], 0
     results: Iterator[tuple[dict, bool]]
+    missing: list[tuple[Case, int, str, int]] = []
     if args.cache is None:
         results = ((r, False) for r in run_cells(run, cells, args.jobs, args.backend))
+    elif args.cached_only:
+        cache = CellCache(args.cache)
+        stored = [(c, cache.get(k)) for c, k in zip(cells, cell_keys(cells), strict=True)]
+        missing = [c for c, v in stored if v is None]
+        results = ((_decode(c, v), True) for c, v in stored if v is not None)
     else:
         results = run_cached(run, cells, cell_keys(cells), CellCache(args.cache), args.jobs,
                              args.backend, encode=_encode, decode=_decode)  # fmt: skip
@@ -246,6 +270,8 @@ def main(argv: list[str] | None = None) -> None:
             flush=True,
         )
     body = report(rows, cases, seeds, steps)
+    if missing:
+        body += "\n" + missing_note(missing, len(cells))
     if reused:
         body += (f"\n{reused} of {len(cells)} cells came from the cache (`--cache`; computed "
                  "by an earlier run, perhaps at another commit, with the same code for the "
@@ -254,6 +280,20 @@ def main(argv: list[str] | None = None) -> None:
     what = "This run" if reused else "Whole run"  # cached cells' time was spent before
     body += f"\n{what}: {(time.perf_counter() - t0) / 60:.1f} min on {args.jobs} jobs.\n"
     write_report(args.out, "Peers: d3rlpy's offline RL on the trust cases", body, threads=1)
+
+
+def missing_note(missing: list[tuple[Case, int, str, int]], total: int) -> str:
+    """What a ``--cached-only`` report lacks: its rows then stand on fewer seeds."""
+    by: dict[tuple[str, str], list[int]] = {}
+    for c, s, m, _ in missing:
+        by.setdefault((label(c), m), []).append(s)
+    parts = [f"{case} {m} (seed{'s' if len(ss) > 1 else ''} {', '.join(map(str, ss))})"
+             for (case, m), ss in by.items()]  # fmt: skip
+    return (
+        f"**{len(missing)} of {total} cells are not in the cache yet** (`--cached-only`), so "
+        f"their rows stand on fewer seeds (the 'works' column counts them): "
+        f"{'; '.join(parts)}.\n"
+    )
 
 
 def _encode(r: dict) -> dict:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import threading
 import time
 from pathlib import Path
@@ -180,6 +181,46 @@ def test_peer_keys_follow_the_code_each_method_runs(tmp_path, monkeypatch):
     monkeypatch.setattr(peers, "_version", lambda package: "9.9")
     nopg6, bc6, _ = peers.cell_keys(cells)
     assert nopg6 != nopg5 and bc6 != bc5
+
+
+def test_peers_cached_only_reports_what_the_cache_holds(tmp_path):
+    """A run of five seeds of every case outlasts a session, so ``--cached-only`` writes the
+    table from the cells stored so far, computing none, and names every cell it lacks; a
+    cell stored by a ``--methods`` run is the same cell (same key) as in a full one."""
+    from benchmarks import peers
+    from benchmarks.trust import QUICK_CASES
+
+    case = QUICK_CASES[0]
+    cells = [(case, 0, "NOPG-D", 20), (case, 0, "BC", 200)]
+    cache = CellCache(tmp_path / "cache")
+    keys = peers.cell_keys(cells)
+    for (c, s, m, n), key, ret in zip(cells, keys, (-120.0, -500.0), strict=True):
+        row = {"case": c, "seed": s, "method": m, "works": m == "NOPG-D", "return": ret,
+               "steps": -ret, "fit_s": 3.0, "grad_steps": n}  # fmt: skip
+        cache.put(key, peers._encode(row))
+    out = tmp_path / "peers.md"
+    peers.main(["--quick", "--cache", str(cache.root), "--cached-only", "--out", str(out)])
+    text = out.read_text()
+    assert re.search(r"^\| mountaincar, 2 demos \| NOPG-D \| 1/1 \| 120\.0 ", text, re.M)
+    assert re.search(r"^\| mountaincar, 2 demos \| BC \| 0/1 \| 500\.0 ", text, re.M)
+    assert "TD3+BC |" not in text and "**NOPG-D**; NOPG-D works 1" in text
+    assert "**3 of 5 cells are not in the cache yet**" in text
+    for method in ("TD3+BC", "IQL", "CQL"):
+        assert f"mountaincar, 2 demos {method} (seed 0)" in text
+    # Nothing was computed or stored.
+    assert sorted(p.name for p in cache.root.iterdir()) == sorted(f"{k}.json" for k in keys)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [(["--methods", "BC,SAC"], "unknown SAC"), (["--cached-only"], "needs --cache")],
+)
+def test_peers_rejects_bad_method_lists(argv, message, capsys):
+    from benchmarks import peers
+
+    with pytest.raises(SystemExit) as stop:
+        peers.main(["--quick", *argv])
+    assert stop.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_a_failed_cell_on_ray_names_the_cell(tmp_path, monkeypatch):
