@@ -278,7 +278,8 @@ def main(argv: list[str] | None = None) -> None:
                  "cell, data and library versions); their 'train s' are from that run.\n"
                  )  # fmt: skip
     what = "This run" if reused else "Whole run"  # cached cells' time was spent before
-    body += f"\n{what}: {(time.perf_counter() - t0) / 60:.1f} min on {args.jobs} jobs.\n"
+    where = "reading the cache" if args.cached_only else f"on {args.jobs} jobs"
+    body += f"\n{what}: {(time.perf_counter() - t0) / 60:.1f} min {where}.\n"
     write_report(args.out, "Peers: d3rlpy's offline RL on the trust cases", body, threads=1)
 
 

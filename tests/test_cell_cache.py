@@ -204,7 +204,7 @@ def test_peers_cached_only_reports_what_the_cache_holds(tmp_path):
     assert re.search(r"^\| mountaincar, 2 demos \| NOPG-D \| 1/1 \| 120\.0 ", text, re.M)
     assert re.search(r"^\| mountaincar, 2 demos \| BC \| 0/1 \| 500\.0 ", text, re.M)
     assert "TD3+BC |" not in text and "**NOPG-D**; NOPG-D works 1" in text
-    assert "**3 of 5 cells are not in the cache yet**" in text
+    assert "**3 of 5 cells are not in the cache yet**" in text and "min reading the cache" in text
     for method in ("TD3+BC", "IQL", "CQL"):
         assert f"mountaincar, 2 demos {method} (seed 0)" in text
     # Nothing was computed or stored.
