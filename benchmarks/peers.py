@@ -288,13 +288,24 @@ def missing_note(missing: list[tuple[Case, int, str, int]], total: int) -> str:
     by: dict[tuple[str, str], list[int]] = {}
     for c, s, m, _ in missing:
         by.setdefault((label(c), m), []).append(s)
-    parts = [f"{case} {m} (seed{'s' if len(ss) > 1 else ''} {', '.join(map(str, ss))})"
+    parts = [f"{case} {m} (seed{'s' if len(ss) > 1 else ''} {_spans(ss)})"
              for (case, m), ss in by.items()]  # fmt: skip
     return (
         f"**{len(missing)} of {total} cells are not in the cache yet** (`--cached-only`), so "
         f"their rows stand on fewer seeds (the 'works' column counts them): "
         f"{'; '.join(parts)}.\n"
     )
+
+
+def _spans(seeds: list[int]) -> str:
+    """[0, 1, 2, 4] -> '0–2, 4': a run's missing seeds are mostly whole ranges."""
+    runs: list[list[int]] = []
+    for s in sorted(seeds):
+        if runs and s == runs[-1][-1] + 1:
+            runs[-1].append(s)
+        else:
+            runs.append([s])
+    return ", ".join(f"{r[0]}–{r[-1]}" if len(r) > 2 else ", ".join(map(str, r)) for r in runs)
 
 
 def _encode(r: dict) -> dict:

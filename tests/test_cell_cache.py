@@ -207,6 +207,7 @@ def test_peers_cached_only_reports_what_the_cache_holds(tmp_path):
     assert "**3 of 5 cells are not in the cache yet**" in text and "min reading the cache" in text
     for method in ("TD3+BC", "IQL", "CQL"):
         assert f"mountaincar, 2 demos {method} (seed 0)" in text
+    assert peers._spans([4, 0, 1, 2]) == "0–2, 4" and peers._spans([1, 2]) == "1, 2"
     # Nothing was computed or stored.
     assert sorted(p.name for p in cache.root.iterdir()) == sorted(f"{k}.json" for k in keys)
 
