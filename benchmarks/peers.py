@@ -28,7 +28,7 @@ a fingerprint of its recorded data, the library versions and the code it runs �
 ``nopg_cli`` and ``benchmarks/trust.py`` for NOPG-D, the evaluation's modules and this
 file's cell functions for the d3rlpy algorithms — so a run can be stopped and continued,
 or widened to more seeds, at the cost of only the cells it lacks. Five seeds of every case
-take about thirteen hours on 2 cores (CQL's 50 cells ten of them), longer than one working
+take about 12.5 hours on 2 cores (CQL's 50 cells about ten of them), longer than one working
 session — ``--methods`` runs some methods first, ``--cached-only`` writes the table from the
 cells stored so far and names the ones missing — and a git-ignored cache is lost with its
 checkout: ``make bench-peers`` keeps its cells in ``benchmarks/cache/peers``,

@@ -101,6 +101,7 @@ SECTIONS = (
         "guided_serial",
         "42. Guided recording, all experiments and arms (the serial half of its Ray timing)",
     ),
+    ("peers_5seeds", "43. Peers on 5 seeds, every case (CQL on the seeds stored so far)"),
 )
 
 
