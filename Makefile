@@ -81,7 +81,8 @@ $(PEERS)/.installed: pyproject.toml constraints.txt
 
 # Every finished cell is kept in CACHE (benchmarks.cells.CellCache; committed, since five
 # seeds take longer than one session): a stopped run, or one with more SEEDS, computes only
-# the cells it lacks. CACHE= runs every cell afresh; METHODS=NOPG-D,BC,... runs only those.
+# the cells it lacks. CACHE= runs every cell afresh; METHODS=NOPG-D,BC,... runs (and
+# reports) only those.
 CACHE ?= benchmarks/cache/peers
 bench-peers: install peers-venv
 	SDL_VIDEODRIVER=dummy $(PEERS)/bin/python -m benchmarks.peers $(if $(SEEDS),--seeds $(SEEDS)) \
