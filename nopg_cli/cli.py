@@ -506,6 +506,8 @@ def evaluate_cmd(
     from nopg_cli.report import eval_summary
     from nopg_cli.tasks import get_task
 
+    interrupts.raise_if_interrupted()  # a signal deferred while the imports ran
+
     pf = load_policy(policy)
     task = get_task(pf.metadata.task, policy)
     check_fits_task(pf, task, policy)
@@ -729,6 +731,8 @@ def fit(
     from nopg_cli.policy import save_fitted
     from nopg_cli.tasks import get_task
 
+    interrupts.raise_if_interrupted()  # a signal deferred while the imports ran
+
     demos = load_many(files)
     task = get_task(demos.task, ", ".join(map(str, files)))
     variant = options["variant"]
@@ -872,6 +876,8 @@ def export(policy: Path, fmt: str, out: Path | None, force: bool) -> None:
     spread over the task's state bounds; a mismatch above 1e-5 is an error.
     """
     from nopg_cli.export import export_policy
+
+    interrupts.raise_if_interrupted()  # a signal deferred while the imports ran
 
     r = export_policy(policy, fmt, out, force=force)
     click.echo(

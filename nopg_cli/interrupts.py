@@ -19,7 +19,21 @@ RECEIVED: list[int] = []
 
 def handler(signum: int, frame: FrameType | None) -> None:
     RECEIVED.append(signum)
+    if _importing(frame):
+        # Raised inside an import, the exception can cross a C++ frame that calls back into
+        # Python (torch's ``import`` does) and abort the process (pybind11: "terminate
+        # called ..."; a CI signal test, exit −6); the caller checks the record once its
+        # imports are done (``raise_if_interrupted``).
+        return
     raise KeyboardInterrupt
+
+
+def _importing(frame: FrameType | None) -> bool:
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
 
 
 def raise_if_interrupted() -> None:
