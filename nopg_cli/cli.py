@@ -115,6 +115,8 @@ def main() -> None:
         # SIGTERM (a scheduler, `kill`) stops like Ctrl+C: each command saves what it has.
         signal.signal(signal.SIGTERM, interrupts.handler)
         signal.signal(signal.SIGINT, interrupts.handler)
+        # A deferred signal's timer must not outlive its command (CliRunner runs the next).
+        click.get_current_context().call_on_close(interrupts.cancel_retry)
 
 
 SOURCES = ("keyboard", "script", "random", "grid")

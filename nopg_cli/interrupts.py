@@ -7,10 +7,15 @@ RuntimeError (``cli._interrupt_caused`` unwraps that), and a library's bare ``ex
 around an optional import swallows it. A fit whose SIGTERM was lost so ran on into its
 100 000 updates in a CI run's signal test. The long loops check the record
 (``raise_if_interrupted``), so a lost interrupt still stops them at their next step.
+
+A signal that lands inside an import is recorded but not raised there (see ``handler``); a
+short SIGALRM timer raises it once the import has returned, so every command stops, not
+only those that check the record after their imports.
 """
 
 from __future__ import annotations
 
+import signal
 from types import FrameType
 
 # Signals ``handler`` turned into KeyboardInterrupt in this process (``__main__`` reads it).
@@ -23,9 +28,39 @@ def handler(signum: int, frame: FrameType | None) -> None:
         # Raised inside an import, the exception can cross a C++ frame that calls back into
         # Python (torch's ``import`` does) and abort the process (pybind11: "terminate
         # called ..."; a CI signal test, exit −6); the caller checks the record once its
-        # imports are done (``raise_if_interrupted``).
+        # imports are done (``raise_if_interrupted``), and the timer raises it once the
+        # import has returned, for the callers that do not check.
+        _retry_soon()
         return
     raise KeyboardInterrupt
+
+
+# Seconds between looks at whether the deferred signal may be raised: short beside any
+# import a person waits for, long beside the check itself (a walk up the stack).
+RETRY_S = 0.02
+
+
+def _retry_soon() -> None:
+    if not hasattr(signal, "setitimer"):  # Windows: the callers' checks are all there is
+        return
+    signal.signal(signal.SIGALRM, _retry)
+    signal.setitimer(signal.ITIMER_REAL, RETRY_S)
+
+
+def _retry(signum: int, frame: FrameType | None) -> None:
+    if not RECEIVED:  # a new command cleared the record: the signal was for an old one
+        return
+    if _importing(frame):
+        _retry_soon()
+        return
+    raise KeyboardInterrupt
+
+
+def cancel_retry() -> None:
+    """Stop a pending timer: the deferred signal has been raised, or its command is over
+    (a test process goes on to run other commands)."""
+    if hasattr(signal, "setitimer"):
+        signal.setitimer(signal.ITIMER_REAL, 0)
 
 
 def _importing(frame: FrameType | None) -> bool:
@@ -40,4 +75,5 @@ def raise_if_interrupted() -> None:
     """KeyboardInterrupt if a signal arrived in this process, handled or not: every one
     means "stop", and the exception it raised may have been lost on the way."""
     if RECEIVED:
+        cancel_retry()
         raise KeyboardInterrupt

@@ -107,6 +107,10 @@ def test_record(tmp_path, nopg_process, source, how, sig):
             assert (said is not None) == (proc.returncode == 0), stdout
         if proc.returncode == 1:
             assert "nothing recorded" in stderr
+        if proc.returncode == 0:  # each run takes seconds past the last moment signalled:
+            # a 0 is a stop that saved what it had, never a run the signal did not reach
+            # (one landing amid the imports was once recorded and then forgotten)
+            assert "interrupted" in stderr, (stdout, stderr)
     if said is not None:
         assert load_demos(out).n_episodes == int(said.group(1)) > 0
     elif out.exists():
@@ -343,3 +347,34 @@ def test_an_early_signal_lost_inside_an_import_still_exits_130():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                        cwd=REPO)  # fmt: skip
     assert r.returncode == 130 and "version" not in r.stdout, (r.returncode, r.stdout, r.stderr)
+
+
+def test_a_signal_during_records_imports_stops_the_recording(tmp_path, nopg_process):
+    """SIGTERM while ``record`` imports its modules is deferred to the end of the import
+    (raised there, it can abort the process) and then raised: the grid (57 600 episodes,
+    many seconds) stops early. Once it was recorded and forgotten, and the grid ran on."""
+    out = tmp_path / "g.npz"
+    argv, env = nopg_process("record", "pendulum", "--source", "grid", "--grid", "120x120x4",
+                             "--seed", "3", "--out", out)  # fmt: skip
+    code = (
+        "import os, signal, sys\n"
+        "class SignalOnImport:\n"  # sends SIGTERM from inside the import system
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'nopg_cli.record.headless':\n"
+        "            os.kill(os.getpid(), signal.SIGTERM)\n"
+        "        return None\n"
+        "sys.meta_path.insert(0, SignalOnImport())\n"
+        "import nopg_cli.__main__ as m\n"
+        f"sys.argv = ['nopg', *{[str(a) for a in argv[3:]]!r}]\n"
+        "m.run()\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=600, cwd=REPO)  # fmt: skip
+    assert "Traceback" not in r.stderr, r.stderr
+    assert r.returncode in (0, 130) and "interrupted" in r.stderr, (r.returncode, r.stderr)
+    if r.returncode == 0:
+        said = re.search(r"wrote .*: (\d+) episodes", r.stdout)
+        assert said is not None and int(said.group(1)) < 120 * 120 * 4, r.stdout
+        assert load_demos(out).n_episodes == int(said.group(1))
+    else:
+        assert not out.exists()
