@@ -92,14 +92,21 @@ def deferred_signals() -> Iterator[None]:
     def hold(signum: int, frame: FrameType | None) -> None:
         caught.append(signum)
 
-    old: dict[int, Any] = {s: signal.signal(s, hold) for s in (signal.SIGINT, signal.SIGTERM)}
+    # SIGALRM too: it is how ``interrupts`` raises a signal deferred during an import.
+    held = (
+        signal.SIGINT,
+        signal.SIGTERM,
+        *([signal.SIGALRM] if hasattr(signal, "SIGALRM") else []),
+    )
+    old: dict[int, Any] = {s: signal.signal(s, hold) for s in held}
     try:
         yield
     finally:
         for s, handler in old.items():
             signal.signal(s, handler)
         for s in dict.fromkeys(caught):
-            signal.raise_signal(s)
+            if s in (signal.SIGINT, signal.SIGTERM) or callable(old[s]):
+                signal.raise_signal(s)
 
 
 @contextmanager

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import signal
 from types import FrameType
+from typing import Any
 
 # Signals ``handler`` turned into KeyboardInterrupt in this process (``__main__`` reads it).
 RECEIVED: list[int] = []
@@ -32,35 +33,44 @@ def handler(signum: int, frame: FrameType | None) -> None:
         # import has returned, for the callers that do not check.
         _retry_soon()
         return
+    cancel_retry()  # raised now: an earlier deferral's timer must not raise it again
     raise KeyboardInterrupt
 
 
 # Seconds between looks at whether the deferred signal may be raised: short beside any
 # import a person waits for, long beside the check itself (a walk up the stack).
 RETRY_S = 0.02
+_armed = False
+_previous_alarm: Any = None  # the SIGALRM handler before ours, put back when we are done
 
 
 def _retry_soon() -> None:
+    global _armed, _previous_alarm
     if not hasattr(signal, "setitimer"):  # Windows: the callers' checks are all there is
         return
-    signal.signal(signal.SIGALRM, _retry)
+    if not _armed:
+        _previous_alarm = signal.signal(signal.SIGALRM, _retry)
+        _armed = True
     signal.setitimer(signal.ITIMER_REAL, RETRY_S)
 
 
 def _retry(signum: int, frame: FrameType | None) -> None:
-    if not RECEIVED:  # a new command cleared the record: the signal was for an old one
-        return
-    if _importing(frame):
+    if RECEIVED and _importing(frame):
         _retry_soon()
         return
-    raise KeyboardInterrupt
+    cancel_retry()
+    if RECEIVED:  # empty: a new command cleared the record, the signal was an old one's
+        raise KeyboardInterrupt
 
 
 def cancel_retry() -> None:
-    """Stop a pending timer: the deferred signal has been raised, or its command is over
-    (a test process goes on to run other commands)."""
-    if hasattr(signal, "setitimer"):
+    """Stop a pending timer and put the SIGALRM handler back: the deferred signal has been
+    raised, or its command is over (a test process goes on to run other commands)."""
+    global _armed
+    if _armed:
         signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, _previous_alarm)
+        _armed = False
 
 
 def _importing(frame: FrameType | None) -> bool:
