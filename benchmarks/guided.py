@@ -52,10 +52,11 @@ class Experiment:
     from_trust: tuple[tuple[int, int], ...] = ()
 
 
-# The trust benchmark's default fits that fail, on 5 and 10 seeds (results/trust.md,
-# trust_10seeds.md): 4 demos with the task's noise, seed 2 (266 steps, one episode short of
-# the flag); noise-free 2 demos, seeds 3, 7 (stalls, 500 steps) and 9 (339, 4 of 20 short);
-# noise-free 4 demos, seed 4 (277, short).
+# The trust benchmark's default fits that failed, on 5 and 10 seeds, when these were chosen
+# (the exact gradient at 2faaf6a): 4 demos with the task's noise, seed 2 (266 steps, one
+# episode short of the flag); noise-free 2 demos, seeds 3, 7 (stalls, 500 steps) and 9 (339,
+# 4 of 20 short); noise-free 4 demos, seed 4 (277, short). Today's default fails only on
+# (3, 7) (results/trust.md, trust_10seeds.md); the set stays, so sections 23 and 42 compare.
 STALLS = ((1, 2), (3, 3), (3, 7), (3, 9), (4, 4))
 EXPERIMENTS = {
     "mountaincar": Experiment("mountaincar", "script", 1, 1, 6, "demos"),
