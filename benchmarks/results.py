@@ -102,6 +102,10 @@ SECTIONS = (
         "42. Guided recording, all experiments and arms (the serial half of its Ray timing)",
     ),
     ("peers_5seeds", "43. Peers on 5 seeds, every case (CQL on the seeds stored so far)"),
+    (
+        "trust_pendulum_1k_10seeds",
+        "44. Trust, pendulum 10³ random samples on 10 seeds (the default)",
+    ),
 )
 
 
